@@ -1,0 +1,41 @@
+# Two commands do everything (see README):  make studio  |  make test
+# Both are idempotent: set-up steps skip what is already installed.
+
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+APT_PACKAGES := build-essential python3-dev portaudio19-dev libfluidsynth3 chromium chromium-driver
+SONG ?= clair_de_lune
+OUT ?= runs/rollout-$(SONG)
+
+.PHONY: setup system venv studio rollout test bench
+
+setup: system venv
+
+system:
+	@missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing system packages:$$missing"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	fi
+
+venv: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	@test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[test]'
+	@touch $@
+
+studio: setup
+	$(VENV)/bin/cantabile-studio --song $(SONG)
+
+rollout: setup
+	$(VENV)/bin/cantabile rollout --song $(SONG) --out $(OUT)
+
+test: setup
+	$(PY) -m pytest -q
+
+bench: setup
+	$(PY) benchmarks/env_step.py
