@@ -177,8 +177,8 @@ def _bundled(name: str) -> Song:
     if name == "twinkle":
         return Song(name, library.twinkle_twinkle_rousseau(), _TWINKLE_SOURCE)
     path = DATA_DIR / "clair_de_lune.json"
-    source = json.loads(path.read_text())["source"]
-    return Song(name, load_score_json(path), f"this repo: {path.name} ({source})")
+    source = "this repo: cantabile_core/data/clair_de_lune.json (Mutopia no. 1778 edition, public domain; details in the file)"
+    return Song(name, load_score_json(path), source)
 
 
 # --- User MIDI files -----------------------------------------------------------------

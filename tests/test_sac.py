@@ -1,0 +1,127 @@
+"""SAC: it learns a small control problem, and the fast learner computes what the plain one does."""
+
+import numpy as np
+import pytest
+import torch
+
+from cantabile_core import sac
+
+
+class PointMass:
+    """1-D point mass: state (x, v), action = force in [-1, 1], reward -x^2 - 0.1 u^2.
+
+    Episodes of 50 steps from x0 ~ U[-1, 1]; a good policy drives x to 0 (return > -5),
+    a random or zero policy stays near -17 (x drifts and is never corrected).
+    """
+
+    dt, horizon = 0.1, 50
+
+    def __init__(self, seed):
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self):
+        self.t = 0
+        self.state = np.array([self.rng.uniform(-1, 1), 0.0], dtype=np.float32)
+        return self.state.copy()
+
+    def step(self, u):
+        x, v = self.state
+        u = float(np.clip(u[0], -1, 1))
+        v = v + self.dt * u
+        x = x + self.dt * v
+        self.state = np.array([x, v], dtype=np.float32)
+        self.t += 1
+        return self.state.copy(), -(x**2) - 0.1 * u**2, self.t >= self.horizon
+
+
+def run_episode(env, learner, deterministic=True):
+    obs, total, done = env.reset(), 0.0, False
+    while not done:
+        obs, r, done = env.step(learner.act(obs, deterministic))
+        total += r
+    return total
+
+
+def test_sac_learns_point_mass():
+    torch.manual_seed(0)
+    config = sac.SACConfig(hidden_dim=64, batch_size=128, discount=0.95, warmup_steps=500, critic_layer_norm=True)
+    learner = sac.SACLearner(2, 1, [-1.0], [1.0], config, seed=0)
+    env = PointMass(0)
+    eval_env = PointMass(123)
+    before = np.mean([run_episode(eval_env, learner) for _ in range(5)])
+    obs_buf, act_buf, rew_buf, next_buf, term_buf = [], [], [], [], []
+    obs = env.reset()
+    rng = np.random.default_rng(0)
+    for step in range(3000):
+        a = rng.uniform(-1, 1, 1).astype(np.float32) if step < config.warmup_steps else learner.act(obs, False)
+        next_obs, r, done = env.step(a)
+        obs_buf.append(obs); act_buf.append(a); rew_buf.append(r); next_buf.append(next_obs); term_buf.append(0.0)
+        obs = env.reset() if done else next_obs
+        if step >= config.warmup_steps:
+            idx = rng.integers(0, len(obs_buf), config.batch_size)
+            t = lambda xs: torch.as_tensor(np.asarray(xs)[idx], dtype=torch.float32)
+            learner.update(sac.Batch(t(obs_buf), t(act_buf), t(rew_buf), config.discount * (1 - t(term_buf)), t(next_buf)))
+    after = np.mean([run_episode(eval_env, learner) for _ in range(5)])
+    assert after > -5.0, f"SAC did not learn the point mass: return {before:.1f} -> {after:.1f}"
+    assert after > before + 5.0
+
+
+def _random_batch(obs_dim, act_dim, sparse, batch=64, seed=0):
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(batch, obs_dim)).astype(np.float32)
+    obs[:, sparse] = (rng.random((batch, len(sparse))) < 0.05) * rng.integers(1, 128, (batch, len(sparse))) / 127
+    nxt = obs.copy()
+    nxt[:, sparse] = np.roll(obs[:, sparse], 1, axis=1)
+    t = lambda x: torch.as_tensor(x, dtype=torch.float32)
+    return sac.Batch(t(obs), t(rng.uniform(-1, 1, (batch, act_dim))), t(rng.normal(size=batch)), torch.full((batch,), 0.8), t(nxt))
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_fast_learner_matches_plain(bf16):
+    obs_dim, act_dim, sparse = 40, 5, list(range(0, 30))
+    fast = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim),
+                          options=sac.LearnerOptions(bf16=bf16), sparse_columns=sparse, seed=1)
+    plain = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim),
+                           options=sac.LearnerOptions.plain(), sparse_columns=sparse, seed=2)
+    for a, b in ((fast.actor, plain.actor), (fast.critic, plain.critic), (fast.target_critic, plain.target_critic)):
+        sac.copy_weights(a, b)
+    batch = _random_batch(obs_dim, act_dim, sparse)
+    tol = 5e-2 if bf16 else 1e-5
+    with torch.no_grad():
+        q_fast = fast.critic(fast._inputs(batch.obs), batch.action)
+        q_plain = plain.critic(batch.obs, batch.action)
+        if not bf16:
+            assert torch.allclose(q_fast, q_plain, atol=tol)
+            assert torch.allclose(fast.actor.mean_action(fast._inputs(batch.obs)), plain.actor.mean_action(batch.obs), atol=tol)
+    # The same update (same noise) moves both to the same weights.
+    for _ in range(3):
+        torch.manual_seed(7)
+        loss_fast = fast.update(batch)
+        torch.manual_seed(7)
+        loss_plain = plain.update(batch)
+        for key in ("losses/qf_loss", "losses/actor_loss", "losses/alpha"):
+            assert loss_fast[key] == pytest.approx(loss_plain[key], rel=tol, abs=tol), key
+    exported = sac.export_actor_state(fast.actor)
+    reference = sac.export_actor_state(plain.actor)
+    for k in reference:
+        assert torch.allclose(exported[k], reference[k], atol=tol * 0.1 + 1e-4), k
+
+
+def test_tanh_log_prob_matches_change_of_variables():
+    torch.manual_seed(0)
+    actor = sac.Actor(3, 2, [-2.0, 0.0], [2.0, 1.0], sac.SACConfig(hidden_dim=16))
+    obs = torch.randn(4000, 3)
+    mu, log_std = actor.distribution(obs[:1])
+    action, log_prob = actor.sample(obs[:1].expand(4000, 3))
+    assert torch.all(action[:, 0].abs() <= 2.0) and torch.all((action[:, 1] >= 0) & (action[:, 1] <= 1))
+    # log prob of the squashed sample, computed independently through torch.distributions
+    base = torch.distributions.Normal(mu[0], log_std[0].exp())
+    transform = torch.distributions.transforms.ComposeTransform([
+        torch.distributions.transforms.TanhTransform(),
+        torch.distributions.transforms.AffineTransform(actor.center, actor.scale),
+    ])
+    dist = torch.distributions.TransformedDistribution(base, transform)
+    inner = ((action - actor.center) / actor.scale).clamp(-0.999, 0.999)
+    expected = dist.log_prob(inner * actor.scale + actor.center).sum(-1)
+    close = inner.abs().max(-1).values < 0.99
+    assert torch.allclose(log_prob[close], expected[close], atol=1e-2)
