@@ -75,7 +75,7 @@ def cmd_score_metrics(args) -> int:
 
     try:
         reference = metrics.load_midi(args.reference)
-        performance = metrics.load_midi(args.performance)
+        performance = metrics.load_midi(args.performance, require_notes=False)
     except metrics.MidiError as error:
         raise UsageError(str(error)) from None
     _print_metrics(metrics.score_midi(reference, performance, args.tau), args.json)

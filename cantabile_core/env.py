@@ -20,6 +20,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 from dm_control.composer.observation import observable
+from dm_control.rl.control import PhysicsError
 from mujoco_utils import composer_utils
 from robopianist.suite.tasks import piano_with_shadow_hands
 
@@ -271,7 +272,11 @@ class CantabileEnv:
 
     def step(self, action: np.ndarray) -> StepResult:
         action = np.clip(np.asarray(action, dtype=np.float64), self.action_low, self.action_high)
-        timestep = self.dm_env.step(action)
+        try:
+            timestep = self.dm_env.step(action)
+        except PhysicsError:  # NaN or divergence in the state ends the episode
+            info = dict(self.task.event_terms)
+            return StepResult(np.nan_to_num(self._last_observation), 0.0, True, False, info)
         observation = self.flatten(timestep.observation)
         info = dict(self.task.reward_fn.reward_terms)
         info.update(self.task.event_terms)

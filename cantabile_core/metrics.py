@@ -66,8 +66,9 @@ def notes_of(pm: pretty_midi.PrettyMIDI) -> List[NoteEvent]:
     return notes
 
 
-def load_midi(path: Path) -> pretty_midi.PrettyMIDI:
-    """Loads a MIDI file for the metrics, with clear errors."""
+def load_midi(path: Path, require_notes: bool = True) -> pretty_midi.PrettyMIDI:
+    """Loads a MIDI file for the metrics, with clear errors. A reference must hold notes;
+    a performance may be silent (a policy that presses nothing)."""
     path = Path(path)
     if not path.is_file():
         raise MidiError(f"cannot read {path}: no such file")
@@ -78,7 +79,7 @@ def load_midi(path: Path) -> pretty_midi.PrettyMIDI:
         pm = pretty_midi.PrettyMIDI(str(path))
     except Exception as error:  # mido raises several types on corrupt files
         raise MidiError(f"{path} is not a readable MIDI file: {error}") from None
-    if not notes_of(pm):
+    if require_notes and not notes_of(pm):
         raise MidiError(f"{path} contains no notes on the 88 piano keys")
     return pm
 

@@ -104,7 +104,7 @@ def write_rollout(result: RolloutResult, out: Path, tau: float = 8) -> Dict[str,
     perf_io.write_midi(reference, out / "reference.mid")
     # Metrics are computed from the files just written, exactly as score-metrics would.
     reference_file = metrics.load_midi(out / "reference.mid")
-    performance_file = metrics.load_midi(out / "performance.mid")
+    performance_file = metrics.load_midi(out / "performance.mid", require_notes=False)
     reference_audio, performance_audio = audio.render(reference_file), audio.render(performance_file)
     audio.write_wav(performance_audio, out / "performance.wav")
     audio.write_wav(reference_audio, out / "reference.wav")

@@ -1,0 +1,31 @@
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("MUJOCO_GL", "disable")
+
+
+@pytest.fixture(scope="session")
+def artifacts_dir() -> Path:
+    """Where tests leave files a person may want to look at (screenshots, renders)."""
+    path = ROOT / "test-artifacts"
+    path.mkdir(exist_ok=True)
+    return path
+
+
+def tiny_song(notes, name="tiny", fingering=True):
+    """A Song from (pitch, start, end, velocity, finger) tuples."""
+    from note_seq.protobuf import music_pb2
+    from robopianist.music import midi_file
+
+    from cantabile_core import songs
+
+    seq = music_pb2.NoteSequence()
+    for pitch, start, end, velocity, finger in notes:
+        seq.notes.add(pitch=pitch, start_time=start, end_time=end, velocity=velocity, part=finger if fingering else 0)
+    seq.total_time = max(n[2] for n in notes)
+    return songs.Song(name, midi_file.MidiFile(seq=seq), "test")

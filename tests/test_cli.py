@@ -1,0 +1,108 @@
+"""The `cantabile` command line: rollout outputs, and clear errors (exit 2) for bad input."""
+
+import json
+import subprocess
+import sys
+import wave
+
+import pytest
+
+from cantabile_core import metrics
+
+
+def cantabile(*args, check=False):
+    return subprocess.run([sys.executable, "-m", "cantabile_core.cli", *map(str, args)], capture_output=True, text=True, check=check)
+
+
+@pytest.fixture(scope="module")
+def rollout_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rollout")
+    cantabile("rollout", "--song", "twinkle", "--policy", "random", "--seed", "1", "--out", out, check=True)
+    return out
+
+
+def test_rollout_writes_every_file(rollout_dir):
+    for name in ("performance.mid", "reference.mid", "performance.wav", "reference.wav", "metrics.json"):
+        assert (rollout_dir / name).stat().st_size > 0, name
+    with wave.open(str(rollout_dir / "performance.wav")) as w:
+        assert w.getnframes() > w.getframerate() * 5  # twinkle plays ~8 s
+    data = json.loads((rollout_dir / "metrics.json").read_text())
+    assert data["steps"] == 158 and data["score_onsets"] == 34 and data["executed_onsets"] > 0
+
+
+def test_rollout_metrics_equal_score_metrics_on_its_own_files(rollout_dir):
+    data = json.loads((rollout_dir / "metrics.json").read_text())
+    out = cantabile("score-metrics", "--reference", rollout_dir / "reference.mid",
+                    "--performance", rollout_dir / "performance.mid", "--json", check=True)
+    scored = json.loads(out.stdout)
+    for key in ("onset_f1", "velocity_mae", "velocity_f1", "mel_l2", "loudness_corr"):
+        assert scored[key] == pytest.approx(data[key], rel=1e-9, abs=1e-12), key
+
+
+def test_performance_velocities_are_realised_not_127(rollout_dir):
+    pm = metrics.load_midi(rollout_dir / "performance.mid")
+    velocities = {n.velocity for n in metrics.notes_of(pm)}
+    assert len(velocities) > 3 and velocities != {127}
+    ref = metrics.load_midi(rollout_dir / "reference.mid")
+    assert max(n.velocity for n in metrics.notes_of(ref)) <= 127
+
+
+def test_rollout_is_deterministic(tmp_path, rollout_dir):
+    cantabile("rollout", "--song", "twinkle", "--policy", "random", "--seed", "1", "--out", tmp_path, check=True)
+    assert (tmp_path / "performance.mid").read_bytes() == (rollout_dir / "performance.mid").read_bytes()
+
+
+def test_unknown_song_lists_the_known_ones(tmp_path):
+    r = cantabile("rollout", "--song", "moonlight", "--out", tmp_path)
+    assert r.returncode == 2
+    assert "unknown song 'moonlight'" in r.stderr and "clair_de_lune" in r.stderr and "nocturne" in r.stderr
+
+
+def test_non_midi_file(tmp_path):
+    bad = tmp_path / "notes.mid"
+    bad.write_text("this is not midi")
+    r = cantabile("rollout", "--song", bad, "--out", tmp_path / "o")
+    assert r.returncode == 2 and "not a MIDI file" in r.stderr
+    r = cantabile("score-metrics", "--reference", bad, "--performance", bad)
+    assert r.returncode == 2 and "not a MIDI file" in r.stderr
+
+
+def test_unreadable_and_missing_files(tmp_path):
+    r = cantabile("score-metrics", "--reference", tmp_path / "missing.mid", "--performance", tmp_path / "missing.mid")
+    assert r.returncode == 2 and "no such file" in r.stderr
+    r = cantabile("rollout", "--song", tmp_path / "missing.mid", "--out", tmp_path / "o")
+    assert r.returncode == 2 and "no such file" in r.stderr
+
+
+def test_midi_without_notes(tmp_path):
+    import pretty_midi
+
+    empty = tmp_path / "empty.mid"
+    pm = pretty_midi.PrettyMIDI()
+    pm.instruments.append(pretty_midi.Instrument(0))
+    pm.write(str(empty))
+    r = cantabile("rollout", "--song", empty, "--out", tmp_path / "o")
+    assert r.returncode == 2 and "no notes" in r.stderr
+    r = cantabile("score-metrics", "--reference", empty, "--performance", empty)
+    assert r.returncode == 2 and "no notes" in r.stderr
+
+
+def test_tau_must_be_positive(rollout_dir):
+    for tau in ("0", "-3", "abc"):
+        r = cantabile("score-metrics", "--reference", rollout_dir / "reference.mid",
+                      "--performance", rollout_dir / "performance.mid", "--tau", tau)
+        assert r.returncode == 2 and "tau" in r.stderr
+
+
+def test_midi_without_fingering_says_so(tmp_path):
+    import pretty_midi
+
+    path = tmp_path / "melody.mid"
+    pm = pretty_midi.PrettyMIDI()
+    inst = pretty_midi.Instrument(0)
+    inst.notes += [pretty_midi.Note(velocity=70, pitch=60 + i, start=0.25 * i, end=0.25 * i + 0.2) for i in range(4)]
+    pm.instruments.append(inst)
+    pm.write(str(path))
+    r = cantabile("rollout", "--song", path, "--out", tmp_path / "o")
+    assert r.returncode == 0, r.stderr
+    assert "fingering reward is disabled" in r.stderr
