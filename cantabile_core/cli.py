@@ -163,4 +163,7 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run the imported module's main, so its exception classes are the ones raised.
+    from cantabile_core import cli as _cli
+
+    sys.exit(_cli.main())

@@ -467,7 +467,7 @@ class SACLearner:
             state = opt.state_dict()
             for idx, s in state["state"].items():
                 for k, v in s.items():
-                    out[f"optim.{name}.{idx}.{k}"] = torch.as_tensor(v).reshape(-1) if not torch.is_tensor(v) or v.dim() == 0 else v
+                    out[f"optim.{name}.{idx}.{k}"] = v.detach().clone() if torch.is_tensor(v) else torch.tensor(v)
         out["updates"] = torch.tensor([self.updates], dtype=torch.int64)
         return out
 
@@ -483,7 +483,7 @@ class SACLearner:
             for k, v in tensors.items():
                 if k.startswith(prefix):
                     idx, field_name = k[len(prefix) :].split(".", 1)
-                    per_param.setdefault(int(idx), {})[field_name] = v.reshape(()) if field_name == "step" else v
+                    per_param.setdefault(int(idx), {})[field_name] = v
             state["state"] = per_param
             opt.load_state_dict(state)
         self.updates = int(tensors["updates"][0])

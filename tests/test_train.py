@@ -1,0 +1,159 @@
+"""Training for real, at toy scale: checkpoints, residuals, frozen bases, resume after kill -9."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cantabile_core import checkpoints, residual, sac, train
+from cantabile_core.env import CantabileEnv, TaskConfig, make_env
+
+TINY = sac.SACConfig(hidden_dim=32, batch_size=32, warmup_steps=60)
+
+
+def tiny_config(out, **kw):
+    args = dict(song="twinkle", method="e2e", out=out, steps=200, eval_every=150, checkpoint_every=100,
+                concurrent=False, progress=False, sac=TINY)
+    args.update(kw)
+    return train.TrainConfig(**args)
+
+
+@pytest.fixture(scope="module")
+def base_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("base")
+    train.train(tiny_config(out, method="robopianist"))
+    return out
+
+
+def test_base_run_writes_a_complete_checkpoint(base_run):
+    ckpt = checkpoints.load_checkpoint(base_run)
+    cfg = ckpt.config
+    assert cfg["steps"] == 200 and cfg["method"] == "robopianist" and cfg["reward"] == {"lambda_vel": 0.0, "lambda_onset": 0.0}
+    assert cfg["observation"]["dim"] == sum(cfg["observation"]["layout"].values())
+    assert (base_run / "policy.safetensors").stat().st_size < 10 * 2**20
+    # the base snapshot at 8/11 of the run
+    assert checkpoints.load_checkpoint(base_run / "base").config["steps"] == round(200 * 8 / 11)
+    rows = checkpoints.read_metrics(base_run)
+    assert any("episode_return" in r for r in rows)
+    assert any("eval/note_f1" in r for r in rows)
+    assert any("losses/qf_loss" in r for r in rows), "updates happened and were logged"
+
+
+def test_checkpoint_round_trip_and_deterministic_eval(base_run):
+    env = make_env("twinkle")
+    policy = checkpoints.load_policy(base_run, env)
+    obs = env.reset(seed=0)
+    a1, a2 = policy(obs), policy(obs)
+    assert np.array_equal(a1, a2) and a1.shape == (env.action_dim,)
+    from cantabile_core import evaluation, songs
+
+    r1 = evaluation.evaluate_one(songs.load("twinkle"), base_run)
+    r2 = evaluation.evaluate_one(songs.load("twinkle"), base_run)
+    assert {k: r1[k] for k in ("note_f1", "onset_f1", "velocity_f1", "mel_l2")} == {k: r2[k] for k in ("note_f1", "onset_f1", "velocity_f1", "mel_l2")}
+
+
+def test_mismatched_observation_shape_is_rejected(base_run, tmp_path):
+    from conftest import tiny_song
+
+    unfingered = tiny_song([(60, 0.0, 0.5, 60, 0), (62, 0.5, 1.0, 60, 0)], fingering=False)
+    env = CantabileEnv(unfingered, TaskConfig())
+    with pytest.raises(checkpoints.CheckpointError) as info:
+        checkpoints.load_policy(base_run, env)
+    message = str(info.value)
+    assert f"({env.observation_dim},)" in message and "(1388,)" in message
+
+
+def test_torn_checkpoint_is_detected(base_run, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(base_run, copy, ignore=shutil.ignore_patterns("train_state*"))
+    cfg = json.loads((copy / "config.json").read_text())
+    cfg["steps"] = 999
+    (copy / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(checkpoints.CheckpointError, match="step"):
+        checkpoints.load_checkpoint(copy)
+
+
+def test_residual_moves_only_fingers_by_at_most_alpha():
+    env = make_env("twinkle")
+    mask = residual.action_mask(env.action_names)
+    names = np.array(env.action_names)
+    assert not mask[[("WRJ" in n) or ("forearm" in n) or n == "sustain" for n in names]].any()
+    assert mask.sum() == 30  # 15 finger actuators per hand with the reduced action space
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        base = rng.uniform(env.action_low, env.action_high)
+        a = residual.compose(base, rng.uniform(-1, 1, env.action_dim), mask, env.action_low, env.action_high)
+        diff = np.abs(a - base.astype(np.float32))
+        assert np.all(diff[mask == 0] == 0)
+        assert np.all(diff <= 0.2 + 1e-6)
+        assert np.all((a >= env.action_low) & (a <= env.action_high))
+    with pytest.raises(ValueError, match="valid"):
+        residual.action_mask(env.action_names, "elbows")
+
+
+def test_residual_training_keeps_the_base_frozen(base_run, tmp_path):
+    before = (base_run / "policy.safetensors").read_bytes()
+    out = tmp_path / "residual"
+    train.train(tiny_config(out, method="residual", base=base_run, steps=120))
+    assert (base_run / "policy.safetensors").read_bytes() == before, "the base checkpoint is untouched"
+    res = checkpoints.load_checkpoint(out)
+    base = checkpoints.load_checkpoint(base_run)
+    for k, v in base.tensors.items():
+        assert torch.equal(res.tensors["base." + k[len("actor."):]], v), k
+    assert res.config["residual"]["alpha"] == 0.2 and res.config["residual"]["base"]["method"] == "robopianist"
+    env = make_env("twinkle")
+    base_policy = checkpoints.load_policy(base_run, env)
+    res_policy = checkpoints.load_policy(out, env)
+    mask = np.asarray(res.config["residual"]["mask"])
+    obs = env.reset(seed=0)
+    for _ in range(20):
+        a_base, a = base_policy(obs), res_policy(obs)
+        diff = np.abs(a - a_base)
+        assert np.all(diff[mask == 0] < 1e-6) and np.all(diff <= 0.2 + 1e-5)
+        obs = env.step(a).observation
+
+
+def test_bad_training_input():
+    with pytest.raises(train.TrainError, match="needs --base"):
+        train.TrainConfig(song="twinkle", method="residual", out="/tmp/x")
+    with pytest.raises(train.TrainError, match="valid: robopianist, e2e, residual"):
+        train.TrainConfig(song="twinkle", method="ppo", out="/tmp/x")
+    r = subprocess.run([sys.executable, "-m", "cantabile_core.cli", "train", "--song", "nope", "--method", "e2e", "--out", "/tmp/x"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "unknown song" in r.stderr
+
+
+def test_concurrent_training_and_resume_after_kill(tmp_path):
+    """A concurrent run killed with SIGKILL resumes from its last checkpoint and finishes."""
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "cantabile_core.cli", "train", "--song", "twinkle", "--method", "e2e", "--steps", "500",
+           "--warmup", "60", "--checkpoint-every", "100", "--eval-every", "1000", "--no-progress", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    deadline = time.time() + 240
+    state = out / "train_state" / "state.json"
+    while time.time() < deadline:
+        if state.exists() and json.loads(state.read_text())["steps"] >= 200:
+            break
+        time.sleep(0.5)
+    else:
+        proc.kill()
+        pytest.fail("the run did not reach its second checkpoint in time")
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = json.loads((out / "train_state" / "state.json").read_text())["steps"]
+    assert checkpoints.load_checkpoint(out).config["steps"] == killed_at  # still loadable
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stdout + r.stderr
+    final = checkpoints.load_checkpoint(out).config
+    assert final["steps"] == 500
+    steps = [row["step"] for row in checkpoints.read_metrics(out) if "episode_return" in row]
+    assert steps == sorted(steps) and steps[-1] <= 500
