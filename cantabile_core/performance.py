@@ -66,7 +66,9 @@ def reference_midi(targets, intensity_per_step, dt: float = C.CONTROL_TIMESTEP) 
     """The score on the control grid; `intensity_per_step` is c at each step (or one float)."""
     pm, piano = _new_midi()
     steps = targets.steps
-    c = np.broadcast_to(np.asarray(intensity_per_step, dtype=np.float64), (steps,))
+    given = np.atleast_1d(np.asarray(intensity_per_step, dtype=np.float64))
+    # Steps not yet played (a performance in progress) keep the last commanded c.
+    c = np.concatenate([given, np.full(max(steps - len(given), 0), given[-1])])[:steps]
     for t, k in zip(*np.nonzero(targets.onset_velocity)):
         end = t + 1
         while end < steps and targets.active[end, k] and not targets.onset_velocity[end, k]:
@@ -90,6 +92,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes files private; these are ordinary outputs
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
