@@ -53,8 +53,12 @@ class PianoScene:
     def light(self, key: int, kind: str) -> None:
         self._lit[key] = kind
 
-    def update(self, pressed: np.ndarray) -> None:
-        """Pushes body poses and key highlights of the current state in one message batch."""
+    def update(self, pressed: np.ndarray, physics) -> None:
+        """Pushes body poses and key highlights of the current state in one message batch.
+
+        `physics` is passed each time: dm_control replaces the Physics object on reset.
+        """
+        self.data = physics.data.ptr
         for key in [k for k in self._lit if not pressed[k]]:
             del self._lit[key]
             self._boxes[key].visible = False

@@ -56,6 +56,7 @@ class LiveSession:
         self.env = CantabileEnv(song, config, seed=0)
         self.policy: Callable = checkpoints.load_policy(policy.path, self.env) if policy.path else rollout.zero_policy(self.env)
         self.lock = threading.RLock()
+        self.env.reset(seed=0)  # dm_control builds the final Physics on the first reset
         self.scene = PianoScene(viser_server, self.env.physics, self.env.task.piano) if viser_server is not None else None
         self.speed = speed
         self.playing = True
@@ -84,7 +85,7 @@ class LiveSession:
             self.finished = False
             self.generation += 1
             if self.scene is not None:
-                self.scene.update(np.zeros(C.NUM_KEYS, dtype=bool))
+                self.scene.update(np.zeros(C.NUM_KEYS, dtype=bool), self.env.physics)
 
     def restart(self) -> None:
         self._reset_state()
@@ -172,7 +173,7 @@ class LiveSession:
             activation = self.env.task.piano.activation.copy()
             self.key_states.append(activation)
             if self.scene is not None:
-                self.scene.update(activation)
+                self.scene.update(activation, self.env.physics)
             self.timing.steps += 1
             self.finished = result.terminated or result.truncated
             return self.finished

@@ -46,6 +46,7 @@ function fillSelect(select, items, value) {
 // --- State ---------------------------------------------------------------------------
 
 async function refreshState() {
+  const asked = performance.now();
   const s = await api("/api/state");
   const first = view.state === null;
   view.state = s;
@@ -60,7 +61,8 @@ async function refreshState() {
   fillSelect($("speed"), s.speeds.map((v) => ({ value: String(v), label: `${v}×` })), String(s.speed));
   $("no-policy").hidden = s.has_policy;
   $("progress").textContent = `step ${s.step} / ${s.steps}${s.finished ? " (finished)" : s.playing ? "" : " (paused)"}`;
-  if (!view.intensityDragging) {
+  // A poll sent before the last intensity change was acknowledged carries the old c.
+  if (!view.intensityDragging && asked > (view.intensitySentAt || 0)) {
     $("intensity").value = s.intensity;
     $("intensity-value").textContent = Number(s.intensity).toFixed(2);
   }
@@ -258,20 +260,32 @@ async function refreshJobs() {
     el.querySelector(".info").textContent =
       `${job.song} · ${job.progress_steps.toLocaleString()} / ${job.steps.toLocaleString()} steps · ` +
       `${job.sps ? job.sps.toFixed(1) + " steps/s" : "–"} · return ${fmt(job.last_return, 1)}`;
+    // Rebuilt only when they change, so a click is not lost to a poll replacing the button under the pointer.
     const buttons = el.querySelector(".buttons");
-    buttons.innerHTML = "";
-    if (job.status === "queued" || job.status === "running") {
-      const b = document.createElement("button");
-      b.textContent = "Cancel";
-      b.className = "cancel";
-      b.onclick = async () => { try { await api(`/api/jobs/${job.id}/cancel`, { json: {} }); say(`cancelled ${job.id}`); } catch (e) { say(e.message, true); } };
-      buttons.appendChild(b);
-    }
-    if (job.has_checkpoint && job.song === view.state.song) {
-      const b = document.createElement("button");
-      b.textContent = "Load checkpoint";
-      b.onclick = () => selectPolicy(`job:${job.id}`);
-      buttons.appendChild(b);
+    const cancellable = job.status === "queued" || job.status === "running";
+    const loadable = job.has_checkpoint && job.song === view.state.song;
+    const buttonsKey = `${cancellable}:${loadable}`;
+    if (buttons.dataset.key !== buttonsKey) {
+      buttons.dataset.key = buttonsKey;
+      buttons.innerHTML = "";
+      if (cancellable) {
+        const b = document.createElement("button");
+        b.textContent = "Cancel";
+        b.className = "cancel";
+        b.onclick = async () => {
+          b.disabled = true;
+          try { await api(`/api/jobs/${job.id}/cancel`, { json: {} }); say(`cancelled ${job.id}`); } catch (e) { say(e.message, true); b.disabled = false; }
+          refreshJobs().catch((e) => say(e.message, true));
+        };
+        buttons.appendChild(b);
+      }
+      if (loadable) {
+        const b = document.createElement("button");
+        b.textContent = "Load checkpoint";
+        b.className = "load";
+        b.onclick = () => selectPolicy(`job:${job.id}`);
+        buttons.appendChild(b);
+      }
     }
     const pre = el.querySelector("pre");
     pre.hidden = job.status !== "failed";
@@ -302,6 +316,7 @@ function wire() {
   slider.onchange = async () => {
     try { await api("/api/intensity", { json: { c: Number(slider.value) } }); say(`intensity ${Number(slider.value).toFixed(2)}`); }
     catch (e) { say(e.message, true); }
+    view.intensitySentAt = performance.now();
     view.intensityDragging = false;
   };
   $("policy").onchange = (e) => selectPolicy(e.target.value);

@@ -1,0 +1,162 @@
+"""The studio's API against a real studio (real simulation, real viser server): every bad input."""
+
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pretty_midi
+import pytest
+from fastapi.testclient import TestClient
+
+from studio.jobs import JobManager
+from studio.server import Studio, create_app
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory):
+    s = Studio("twinkle", tmp_path_factory.mktemp("studio-data"))
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def client(studio):
+    return TestClient(create_app(studio))
+
+
+def midi_bytes(notes=((60, 0.0, 0.5),)) -> bytes:
+    pm = pretty_midi.PrettyMIDI()
+    inst = pretty_midi.Instrument(0)
+    for pitch, start, end in notes:
+        inst.notes.append(pretty_midi.Note(velocity=70, pitch=pitch, start=start, end=end))
+    pm.instruments.append(inst)
+    buf = io.BytesIO()
+    pm.write(buf)
+    return buf.getvalue()
+
+
+def test_state_and_roll(client):
+    state = client.get("/api/state").json()
+    assert state["song"] == "twinkle" and state["steps"] == 158
+    roll = client.get("/api/roll").json()
+    assert len(roll["notes"]) == 34 and all(n["target"] == n["written"] for n in roll["notes"])
+
+
+def test_unknown_song_and_policy_leave_the_performance_untouched(client):
+    before = client.get("/api/state").json()
+    r = client.post("/api/select", json={"song": "moonlight"})
+    assert r.status_code == 404 and "unknown song 'moonlight'" in r.json()["error"] and "clair_de_lune" in r.json()["error"]
+    r = client.post("/api/select", json={"policy": "shipped:../../etc"})
+    assert r.status_code == 404 and "unknown policy" in r.json()["error"]
+    after = client.get("/api/state").json()
+    assert after["generation"] == before["generation"] and after["song"] == before["song"] and after["step"] >= before["step"]
+
+
+def test_intensity_is_applied_at_the_next_control_step(client, studio):
+    r = client.post("/api/intensity", json={"c": 3.0})
+    assert r.status_code == 422 and "intensity must be within" in r.json()["error"]
+    client.post("/api/control", json={"action": "play"})
+    r = client.post("/api/intensity", json={"c": 1.5})
+    assert r.status_code == 200
+    deadline = time.time() + 10
+    while not studio.session.timing.intensity_applied and time.time() < deadline:
+        time.sleep(0.05)
+    applied = studio.session.timing.intensity_applied[-1]
+    assert applied["c"] == 1.5 and applied["applied_step"] - applied["requested_step"] <= 1
+    future = [n for n in client.get("/api/roll").json()["notes"] if n["step"] > studio.session.step]
+    assert future and all(n["target"] == min(127, max(1, round(1.5 * n["written"]))) for n in future)
+
+
+def test_control_validation(client):
+    assert client.post("/api/control", json={"action": "dance"}).status_code == 422
+    r = client.post("/api/control", json={"action": "speed", "speed": 7})
+    assert r.status_code == 422 and "speed must be one of" in r.json()["error"]
+    assert client.post("/api/control", json={"action": "speed", "speed": 2.0}).json()["speed"] == 2.0
+    client.post("/api/control", json={"action": "speed", "speed": 1.0})
+
+
+def test_uploads_are_checked(client, studio):
+    r = client.post("/api/upload", files={"file": ("big.mid", b"MThd" + b"\0" * (3 * 2**20), "audio/midi")})
+    assert r.status_code == 413 and "limit" in r.json()["error"]
+    r = client.post("/api/upload", files={"file": ("notes.txt", b"hello", "text/plain")})
+    assert r.status_code == 400 and "not a MIDI file" in r.json()["error"]
+    r = client.post("/api/upload", files={"file": ("empty.mid", b"", "audio/midi")})
+    assert r.status_code == 400 and "empty" in r.json()["error"]
+    r = client.post("/api/upload", files={"file": ("silent.mid", midi_bytes(()), "audio/midi")})
+    assert r.status_code == 400 and "no notes" in r.json()["error"]
+    r = client.post("/api/upload", files={"file": ("../../../evil name.mid", midi_bytes(), "audio/midi")})
+    assert r.status_code == 200
+    name = r.json()["song"]
+    stored = list((studio.library.uploads).glob("*.mid"))
+    assert len(stored) == 1 and stored[0].parent == studio.library.uploads and ".." not in stored[0].name
+    assert name in client.get("/api/state").json()["songs"]
+    assert not list(studio.library.uploads.parent.parent.glob("evil*"))
+
+
+def test_no_request_path_reaches_the_filesystem(client):
+    for path in ("/assets/../pyproject.toml", "/assets/%2e%2e%2fpyproject.toml", "/assets/..%2Fpyproject.toml",
+                 "/api/audio/..%2F..%2Fetc%2Fpasswd", "/api/export/..%2Fconfig", "/api/jobs/..%2F..%2Fuploads"):
+        r = client.get(path)
+        assert r.status_code == 404, path
+        assert "[project]" not in r.text and "root:" not in r.text
+    assert client.get("/assets/app.js").status_code == 200
+
+
+def test_exports_are_named_and_valid(client):
+    r = client.get("/api/export/midi")
+    assert r.status_code == 200 and r.content[:4] == b"MThd"
+    assert 'filename="twinkle_none_c' in r.headers["content-disposition"]
+    r = client.get("/api/export/wav")
+    assert r.status_code == 200 and r.content[:4] == b"RIFF"
+
+
+def test_job_input_is_validated(client):
+    assert client.post("/api/jobs", json={"method": "ppo", "steps": 10}).status_code == 422
+    assert client.post("/api/jobs", json={"method": "e2e", "steps": 0}).status_code == 422
+    r = client.post("/api/jobs", json={"method": "residual", "steps": 10})
+    assert r.status_code == 422 and "base" in r.json()["error"]
+    r = client.post("/api/jobs", json={"method": "residual", "steps": 10, "base": "none"})
+    assert r.status_code == 422
+    assert client.get("/api/jobs/does-not-exist").status_code == 404
+    assert client.post("/api/jobs/does-not-exist/cancel").status_code == 404
+
+
+def test_a_killed_job_shows_as_failed_and_survives_a_restart(tmp_path):
+    jobs = JobManager(tmp_path / "jobs", max_running=1, poll_s=0.2)
+    first = jobs.submit("twinkle", "e2e", 100_000, song_arg="twinkle")
+    second = jobs.submit("twinkle", "e2e", 50, song_arg="twinkle")
+    assert jobs.get(first["id"])["status"] == "running" and jobs.get(second["id"])["status"] == "queued"
+    pid = jobs.get(first["id"])["pid"]
+    time.sleep(8)  # let the trainer start and write to its log
+    os.killpg(pid, signal.SIGKILL)
+    deadline = time.time() + 30
+    while jobs.get(first["id"])["status"] == "running" and time.time() < deadline:
+        time.sleep(0.2)
+    failed = jobs.get(first["id"])
+    assert failed["status"] == "failed" and "exited with code" in failed["error"] and failed["log_tail"]
+    # the queue moves on
+    deadline = time.time() + 10
+    while jobs.get(second["id"])["status"] == "queued" and time.time() < deadline:
+        time.sleep(0.2)
+    assert jobs.get(second["id"])["status"] in ("running", "done")
+    jobs.cancel(second["id"]) if jobs.get(second["id"])["status"] == "running" else None
+    jobs.close()
+    again = JobManager(tmp_path / "jobs")
+    assert {j["id"] for j in again.list()} == {first["id"], second["id"]}
+    again.close()
+
+
+def test_studio_command_rejects_bad_input(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "studio.server", "--song", "moonlight", "--data-dir", str(tmp_path)],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and "unknown song 'moonlight'" in r.stderr and "nocturne" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "studio.server", "--song", "twinkle", "--checkpoint", str(tmp_path / "nope"),
+                        "--data-dir", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and "no checkpoint" in r.stderr

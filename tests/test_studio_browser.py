@@ -1,0 +1,535 @@
+"""The studio's real page in headless Chromium: the 3D scene, the intensity slider, audio,
+exports, a training job and two tabs, against a `cantabile-studio` subprocess.
+
+Uses the system Chromium (/usr/bin/chromium) through the `playwright` package; skipped
+when either is missing. One studio and one browser serve the whole module, so each test
+first puts the shared live session into the state it needs (speed, intensity, restart).
+Screenshots and downloads go to test-artifacts/.
+"""
+
+import io
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.request
+import wave
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sync_api = pytest.importorskip("playwright.sync_api")
+
+ROOT = Path(__file__).resolve().parents[1]
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--disable-quic", "--enable-unsafe-swiftshader",
+    "--use-angle=swiftshader", "--autoplay-policy=no-user-gesture-required",
+]
+SONG = "clair_de_lune"
+DT = 0.05  # control timestep (s)
+
+if not os.path.exists(CHROMIUM):
+    pytest.skip(f"no system Chromium at {CHROMIUM}", allow_module_level=True)
+
+
+def commanded(written: int, c: float) -> int:
+    """clip(round(c * written), 1, 127): the commanded target the page must show."""
+    return int(min(max(round(c * written), 1), 127))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(predicate, timeout: float, interval: float = 0.25, what: str = "condition"):
+    """Polls predicate() until it returns something truthy; returns that value."""
+    deadline = time.monotonic() + timeout
+    last_error = None
+    while True:
+        try:
+            value = predicate()
+            if value:
+                return value
+        except Exception as error:  # noqa: BLE001 - report the last failure on timeout
+            last_error = error
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}" +
+                                 (f" (last error: {last_error!r})" if last_error else ""))
+        time.sleep(interval)
+
+
+# --- The studio ----------------------------------------------------------------------
+
+
+class StudioProcess:
+    def __init__(self, proc: subprocess.Popen, url: str, output: list):
+        self.proc = proc
+        self.url = url.rstrip("/")
+        self.output = output
+
+    def api(self, path: str, json_body=None, timeout: float = 60):
+        data = None if json_body is None else json.dumps(json_body).encode()
+        request = urllib.request.Request(self.url + path, data=data, method="POST" if data is not None else "GET",
+                                         headers={"Content-Type": "application/json"} if data is not None else {})
+        with urllib.request.urlopen(request, timeout=timeout) as response:
+            return json.loads(response.read())
+
+    def log(self) -> str:
+        return "".join(self.output[-60:])
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory):
+    data_dir = tmp_path_factory.mktemp("studio-data")
+    port = free_port()
+    script = Path(sys.executable).parent / "cantabile-studio"
+    command = [str(script)] if script.exists() else [sys.executable, "-m", "studio.server"]
+    command += ["--song", SONG, "--port", str(port), "--data-dir", str(data_dir)]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
+    output, ready = [], threading.Event()
+    found = {}
+
+    def reader():
+        for line in proc.stdout:
+            output.append(line)
+            match = re.search(r"Cantabile Studio: open (http://\S+)", line)
+            if match and not ready.is_set():
+                found["url"] = match.group(1)
+                ready.set()
+
+    threading.Thread(target=reader, daemon=True).start()
+    deadline = time.monotonic() + 150
+    while not ready.wait(0.5):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            _stop(proc)
+            pytest.fail(f"cantabile-studio did not come up (rc={proc.poll()}):\n{''.join(output[-60:])}")
+    assert found["url"] == f"http://127.0.0.1:{port}/"
+    server = StudioProcess(proc, found["url"], output)
+    try:
+        yield server
+    finally:
+        job_pids = []
+        try:  # trainers run in their own sessions and outlive the studio: cancel them first
+            for job in server.api("/api/jobs", timeout=10)["jobs"]:
+                if job.get("pid"):
+                    job_pids.append(job["pid"])
+                if job["status"] in ("queued", "running"):
+                    server.api(f"/api/jobs/{job['id']}/cancel", {}, timeout=30)
+        except Exception:  # noqa: BLE001 - best effort; the pids are killed below
+            pass
+        _stop(proc)
+        for pid in job_pids:
+            try:
+                os.killpg(pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    except ProcessLookupError:
+        pass
+
+
+# --- The browser ---------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with tempfile.TemporaryDirectory(prefix="cantabile-chromium-") as profile:
+        with sync_api.sync_playwright() as p:
+            context = p.chromium.launch_persistent_context(
+                profile, executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True,
+                viewport={"width": 1280, "height": 1000}, accept_downloads=True)
+            context.set_default_timeout(30_000)
+            try:
+                yield context
+            finally:
+                context.close()
+
+
+def open_page(browser, studio):
+    page = browser.new_page()
+    page.errors = []
+    page.on("pageerror", lambda error: page.errors.append(str(error)))
+    page.goto(studio.url + "/")
+    page.wait_for_function("view.state !== null && view.notes.length > 0", timeout=30_000)
+    return page
+
+
+@pytest.fixture(scope="module")
+def page(browser, studio):
+    page = open_page(browser, studio)
+    yield page
+    page.close()
+
+
+# --- Page helpers ----------------------------------------------------------------------
+
+
+def set_slider(page, c: float) -> None:
+    """Moves the intensity slider as a user would: a new value, then input and change events."""
+    page.eval_on_selector("#intensity", """(el, v) => {
+        el.value = String(v);
+        el.dispatchEvent(new Event("input", { bubbles: true }));
+        el.dispatchEvent(new Event("change", { bubbles: true }));
+    }""", c)
+
+
+def set_intensity(page, studio, c: float) -> None:
+    set_slider(page, c)
+    wait_until(lambda: abs(studio.api("/api/state")["intensity"] - c) < 1e-9, 10, what=f"the studio to take c={c}")
+    wait_until(lambda: page.inner_text("#intensity-value") == f"{c:.2f}", 10, what=f"#intensity-value to read {c:.2f}")
+
+
+def set_speed(page, studio, speed: float) -> None:
+    page.select_option("#speed", str(speed) if speed != int(speed) else str(int(speed)))
+    wait_until(lambda: studio.api("/api/state")["speed"] == speed, 10, what=f"speed {speed}")
+
+
+def progress_step(page) -> int:
+    match = re.match(r"step (\d+) / (\d+)", page.inner_text("#progress"))
+    assert match, page.inner_text("#progress")
+    return int(match.group(1))
+
+
+def restart(page, studio) -> int:
+    """Presses Restart; returns the new generation once the page has picked it up."""
+    before = studio.api("/api/state")["generation"]
+    page.click("#restart")
+    generation = wait_until(lambda: (g := studio.api("/api/state")["generation"]) > before and g, 10, what="a restart")
+    wait_until(lambda: page.evaluate("view.generation") == generation, 10, what="the page to see the restart")
+    return generation
+
+
+def image_stats(png: bytes):
+    from PIL import Image
+
+    pixels = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+    colours = len(np.unique(pixels.reshape(-1, 3), axis=0))
+    dark = float((pixels.mean(axis=2) < 90).mean())
+    return float(pixels.std()), colours, dark
+
+
+def scene_canvas(page):
+    """The viser iframe's 3D canvas (the largest canvas in it)."""
+    frame = page.locator("#viewer").element_handle().content_frame()
+    assert frame is not None, "the viewer iframe has no frame"
+    frame.locator("canvas").first.wait_for(state="attached", timeout=60_000)
+    index = frame.evaluate("""() => {
+        const cs = [...document.querySelectorAll("canvas")];
+        let best = -1, area = 0;
+        cs.forEach((c, i) => { const a = c.width * c.height; if (a > area) { area = a; best = i; } });
+        return best;
+    }""")
+    assert index >= 0, "no canvas with a drawing buffer in the viewer"
+    return frame.locator("canvas").nth(index)
+
+
+# --- Tests ---------------------------------------------------------------------------
+
+
+def test_page_loads_and_scene_draws(page, studio, artifacts_dir):
+    assert page.title() == "Cantabile Studio"
+    assert "Cantabile" in page.inner_text("h1")
+    state = studio.api("/api/state")
+    assert page.get_attribute("#viewer", "src") == f"http://127.0.0.1:{state['viser_port']}/"
+    assert page.input_value("#song") == SONG
+    set_speed(page, studio, 1.0)
+    restart(page, studio)
+
+    canvas = wait_until(lambda: scene_canvas(page), 60, interval=1, what="the viser canvas")
+
+    def drawn():
+        png = canvas.screenshot()
+        std, colours, dark = image_stats(png)
+        return (std > 15 and colours > 200 and dark > 0.002) and (png, std, colours, dark)
+
+    png, std, colours, dark = wait_until(drawn, 60, interval=2, what="the 3D scene to draw (non-blank canvas)")
+    (artifacts_dir / "studio_scene.png").write_bytes(png)
+    viewer_png = page.locator("#viewer").screenshot(path=str(artifacts_dir / "studio_viewer.png"))
+    v_std, v_colours, _ = image_stats(viewer_png)
+    print(f"scene canvas: std {std:.1f}, {colours} colours, {dark:.1%} dark; viewer: std {v_std:.1f}, {v_colours} colours")
+    assert v_std > 15 and v_colours > 200, "the viewer element looks blank"
+
+    # The scene is live: the hands move while the policy plays.
+    time.sleep(3)
+    later = canvas.screenshot()
+    changed = float((np.asarray(_rgb(later)) != np.asarray(_rgb(png))).any(axis=2).mean())
+    print(f"scene pixels changed over 3 s of play: {changed:.2%}")
+    page.screenshot(path=str(artifacts_dir / "studio.png"), full_page=True)
+    assert changed > 0.001, "the 3D scene did not change while the performance played"
+    assert progress_step(page) > 0
+    assert not page.errors, f"JavaScript errors on the page: {page.errors}"
+
+
+def _rgb(png: bytes):
+    from PIL import Image
+
+    return Image.open(io.BytesIO(png)).convert("RGB")
+
+
+def test_intensity_slider_changes_commanded_targets(page, studio, artifacts_dir):
+    set_speed(page, studio, 1.0)
+    set_intensity(page, studio, 1.0)
+    restart(page, studio)
+    wait_until(lambda: studio.api("/api/state")["step"] >= 40, 30, what="40 steps of play")
+    c = 0.6
+    step_before = studio.api("/api/state")["step"]
+    set_slider(page, c)
+    assert page.inner_text("#intensity-value") == "0.60"  # updates on input, before the server answers
+    wait_until(lambda: abs(studio.api("/api/state")["intensity"] - c) < 1e-9, 10, what="the studio to take c")
+
+    def check(notes, step):
+        future = [n for n in notes if n["step"] >= step]
+        wrong = [n for n in future if n["target"] != commanded(n["written"], c)]
+        return future, wrong
+
+    # What the page holds (and draws).
+    def page_updated():
+        held = page.evaluate("({ step: view.step, notes: view.notes.map(n => ({ step: n.step, key: n.key, pitch: n.pitch,"
+                             " written: n.written, target: n.target })) })")
+        future, wrong = check(held["notes"], held["step"])
+        return future and not wrong and held
+
+    held = wait_until(page_updated, 15, what=f"the piano roll's future targets to follow c={c}")
+    future, _ = check(held["notes"], held["step"])
+    assert any(n["target"] != n["written"] for n in future), "c=0.6 changed no target: the check is vacuous"
+    played = [n for n in held["notes"] if n["step"] < step_before]
+    assert played, "no score note was due before the change"
+    assert all(n["target"] == commanded(n["written"], 1.0) for n in played), "targets of played notes changed"
+
+    # What the API says.
+    roll = studio.api("/api/roll")
+    future, wrong = check(roll["notes"], roll["step"])
+    assert future and not wrong, f"/api/roll targets do not follow c={c}: {wrong[:5]}"
+    assert roll["intensity"] == pytest.approx(c)
+
+    # The tooltip of a future note on the roll says the same.
+    page.locator("#roll").scroll_into_view_if_needed()
+    box = page.locator("#roll").bounding_box()
+    note = page.evaluate("""() => {
+        const n = view.notes.filter((n) => n.step > view.step + 60).pop();
+        return n && { step: n.step, pitch: n.pitch, box: n._box };
+    }""")
+    assert note, "no future note on the roll"
+    x0, _, x1, y1 = note["box"]
+    page.mouse.move(box["x"] + (x0 + x1) / 2, box["y"] + y1 - 2)
+    wait_until(lambda: page.locator("#tooltip").is_visible(), 5, what="the roll tooltip")
+    tip = page.inner_text("#tooltip")
+    match = re.search(r"MIDI (\d+)\)\s+step (\d+)\s+target (\d+) \(written (\d+)\)", tip)
+    assert match, f"unexpected tooltip: {tip!r}"
+    pitch, step, target, written = map(int, match.groups())
+    assert step > held["step"] and target == commanded(written, c), tip
+    page.mouse.move(0, 0)
+    page.screenshot(path=str(artifacts_dir / "studio_intensity.png"), full_page=True)
+    assert page.inner_text("#intensity-value") == "0.60"
+    assert float(page.input_value("#intensity")) == pytest.approx(c)
+
+
+def test_velocity_response_to_intensity(page, studio, artifacts_dir):
+    """Plays the song at c=0.5 and at c=1.5 (4x speed, restart in between) and compares the
+    realised velocities. Asserts louder playing only when both windows have matched onsets."""
+    set_speed(page, studio, 4.0)
+    windows = {}
+    try:
+        for c in (0.5, 1.5):
+            set_intensity(page, studio, c)
+            generation = restart(page, studio)
+            wait_until(lambda: "(finished)" in page.inner_text("#progress"), 90, interval=0.5,
+                       what=f"the song to finish at c={c}")
+            roll = studio.api("/api/roll")
+            assert roll["generation"] == generation and roll["step"] == roll["steps"]
+            onsets = roll["onsets"]
+            held = []
+            if onsets:
+                held = wait_until(lambda: page.evaluate(f"view.generation === {generation} && "
+                                                        f"view.onsets.length === {len(onsets)} && view.onsets"),
+                                  10, what="the page to hold every onset")
+            assert [(o["step"], o["key"], o["velocity"]) for o in held] == \
+                [(o["step"], o["key"], o["velocity"]) for o in onsets]
+            matched = [o for o in onsets if o["target"] is not None]
+            # Matched onsets carry the commanded target for this c.
+            notes = {(n["step"], n["key"]): n for n in roll["notes"]}
+            for o in matched:
+                assert o["target"] == commanded(notes[(o["step"], o["key"])]["written"], c)
+            achieved = np.mean([o["velocity"] for o in matched]) if matched else None
+            shown = wait_until(lambda: (t := page.inner_text("#achieved-loudness")) and t, 5)
+            assert shown == (f"{achieved:.1f}" if matched else "–")
+            windows[c] = {
+                "onsets": len(onsets), "matched": len(matched),
+                "mean_velocity_all": float(np.mean([o["velocity"] for o in onsets])) if onsets else None,
+                "mean_velocity_matched": float(achieved) if matched else None,
+                "mean_target_matched": float(np.mean([o["target"] for o in matched])) if matched else None,
+                "velocities": [o["velocity"] for o in onsets],
+            }
+    finally:
+        set_speed(page, studio, 1.0)
+    (artifacts_dir / "studio_velocity_response.json").write_text(json.dumps(windows, indent=2) + "\n")
+    print("velocity response:", json.dumps(windows))
+    low, high = windows[0.5], windows[1.5]
+    if low["matched"] and high["matched"]:
+        assert high["mean_velocity_matched"] > low["mean_velocity_matched"], windows
+    else:
+        print("not asserted: the policy produced no matched onsets in at least one window")
+
+
+def test_audio_renders_and_plays(page, studio):
+    page.click("#render")
+    duration = wait_until(lambda: page.evaluate("""() => {
+        const d = document.getElementById("audio-performance").duration;
+        return Number.isFinite(d) && d > 0 && d;
+    }"""), 60, interval=0.5, what="#audio-performance to load (finite duration > 0)")
+    reference = wait_until(lambda: page.evaluate("""() => {
+        const d = document.getElementById("audio-reference").duration;
+        return Number.isFinite(d) && d > 0 && d;
+    }"""), 60, interval=0.5, what="#audio-reference to load")
+    steps = studio.api("/api/state")["steps"]
+    assert reference >= steps * DT * 0.95, f"the reference ({reference:.1f} s) is shorter than the song"
+    result = page.evaluate("""async () => {
+        const a = document.getElementById("audio-performance");
+        try { await a.play(); } catch (e) { return { error: String(e) }; }
+        return { paused: a.paused, t: a.currentTime };
+    }""")
+    assert "error" not in result, result
+    start = result["t"]
+    time.sleep(1.5)
+    now = page.evaluate("() => { const a = document.getElementById('audio-performance'); return { paused: a.paused, t: a.currentTime, ended: a.ended }; }")
+    page.evaluate("document.getElementById('audio-performance').pause()")
+    print(f"performance audio {duration:.2f} s, reference {reference:.2f} s; playback {start:.2f} -> {now['t']:.2f} s")
+    assert not now["paused"] or now["ended"]
+    assert now["t"] > start + 0.3 or now["ended"], f"playback did not advance: {start} -> {now}"
+
+
+def test_exports_are_valid_files(page, studio, artifacts_dir):
+    import pretty_midi
+
+    page.click("#pause")
+    wait_until(lambda: not studio.api("/api/state")["playing"], 10, what="pause")
+    set_intensity(page, studio, 0.75)
+    onsets = studio.api("/api/roll")["onsets"]
+    try:
+        with page.expect_download(timeout=90_000) as info:
+            page.click("#export-midi")
+        midi = info.value
+        midi_path = artifacts_dir / "studio_export.mid"
+        midi.save_as(midi_path)
+        with page.expect_download(timeout=90_000) as info:
+            page.click("#export-wav")
+        wav = info.value
+        wav_path = artifacts_dir / "studio_export.wav"
+        wav.save_as(wav_path)
+    finally:
+        page.click("#play")
+    for download, suffix in ((midi, ".mid"), (wav, ".wav")):
+        name = download.suggested_filename
+        assert SONG in name and "c0.75" in name and name.endswith(suffix), name
+
+    data = midi_path.read_bytes()
+    assert data[:4] == b"MThd"
+    pm = pretty_midi.PrettyMIDI(str(midi_path))
+    notes = [n for inst in pm.instruments for n in inst.notes]
+    assert len(notes) >= len(onsets)
+    assert {o["key"] + 21 for o in onsets} <= {n.pitch for n in notes}
+
+    data = wav_path.read_bytes()
+    assert data[:4] == b"RIFF" and data[8:12] == b"WAVE"
+    with wave.open(str(wav_path)) as w:
+        frames, rate, channels = w.getnframes(), w.getframerate(), w.getnchannels()
+    print(f"exports: {midi.suggested_filename} ({len(notes)} notes), {wav.suggested_filename} ({frames / rate:.2f} s)")
+    assert frames > 0 and rate >= 8000 and channels in (1, 2)
+
+
+def test_training_job_progress_and_cancel(page, studio, artifacts_dir):
+    page.click("#pause")  # leaves the CPU to the trainer
+    wait_until(lambda: not studio.api("/api/state")["playing"], 10, what="pause")
+    before = {j["id"] for j in studio.api("/api/jobs")["jobs"]}
+    page.select_option("#job-method", "e2e")
+    page.fill("#job-steps", "3000")
+    page.fill("#job-seed", "0")
+    page.select_option("#job-base", "")
+    started = time.monotonic()
+    page.click("#job-start")
+    new = wait_until(lambda: [j for j in studio.api("/api/jobs")["jobs"] if j["id"] not in before], 15,
+                     what="the job to be submitted")
+    assert len(new) == 1
+    job = new[0]
+    assert job["method"] == "e2e" and job["steps"] == 3000 and job["song"] == SONG
+    row = page.locator(f"#job-{job['id']}")
+    try:
+        wait_until(lambda: row.locator(".status").inner_text().startswith("running"), 30,
+                   what="the job row to show running")
+
+        def progress():
+            text = row.locator(".info").inner_text()
+            match = re.search(r"([\d,.\s]+) / 3[,.\s]?000 steps", text)
+            return match and int(re.sub(r"\D", "", match.group(1)) or 0) > 0 and text
+
+        info = wait_until(progress, 240, interval=1, what="the job row to show progress > 0")
+        print(f"job progress after {time.monotonic() - started:.0f} s: {info}")
+        page.screenshot(path=str(artifacts_dir / "studio_job.png"), full_page=True)
+        assert studio.api(f"/api/jobs/{job['id']}")["progress_steps"] > 0
+        row.locator("button.cancel").click()
+        wait_until(lambda: row.locator(".status").inner_text().startswith("cancelled"), 30,
+                   what="the job row to show cancelled")
+    finally:
+        if studio.api(f"/api/jobs/{job['id']}")["status"] in ("queued", "running"):
+            studio.api(f"/api/jobs/{job['id']}/cancel", {})
+        page.click("#play")
+    assert studio.api(f"/api/jobs/{job['id']}")["status"] == "cancelled"
+    wait_until(lambda: row.locator("button.cancel").count() == 0, 5, what="the Cancel button to go")
+    pid = studio.api(f"/api/jobs/{job['id']}")["pid"]
+    assert pid and not _process_running(pid), f"the trainer (pid {pid}) still runs after Cancel"
+
+
+def _process_running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def test_two_tabs_show_the_same_performance(page, browser, studio, artifacts_dir):
+    set_speed(page, studio, 1.0)
+    generation = restart(page, studio)
+    second = open_page(browser, studio)
+    try:
+        assert second.title() == "Cantabile Studio"
+        assert second.get_attribute("#viewer", "src") == page.get_attribute("#viewer", "src")
+        for p in (page, second):
+            assert p.input_value("#song") == SONG
+            wait_until(lambda: p.evaluate("view.generation") == generation, 10, what="both tabs on the same run")
+        first_steps = [progress_step(p) for p in (page, second)]
+        time.sleep(2.5)
+        later_steps = [progress_step(p) for p in (page, second)]
+        live = studio.api("/api/state")["step"]
+        print(f"tab steps {first_steps} -> {later_steps}; studio at {live}")
+        for a, b in zip(first_steps, later_steps):
+            assert b > a, f"step counter did not advance: {first_steps} -> {later_steps}"
+        assert abs(later_steps[0] - later_steps[1]) <= 30, later_steps
+        second.screenshot(path=str(artifacts_dir / "studio_second_tab.png"), full_page=True)
+        assert not second.errors, second.errors
+    finally:
+        second.close()
+    assert not page.errors, page.errors
