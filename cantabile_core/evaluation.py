@@ -32,7 +32,28 @@ def _env_for(song, config: dict, intensity: float) -> CantabileEnv:
     return CantabileEnv(song, task, seed=0)
 
 
+class _one_thread:
+    """Policy arithmetic on one thread, so a checkpoint's rollout is bit-for-bit repeatable
+    (summation order in a multi-threaded matmul can differ, and physics amplifies it)."""
+
+    def __enter__(self):
+        import torch
+
+        self.before = torch.get_num_threads()
+        torch.set_num_threads(1)
+
+    def __exit__(self, *exc):
+        import torch
+
+        torch.set_num_threads(self.before)
+
+
 def evaluate_one(song, checkpoint: Path, intensity: float = 1.0, taus: Optional[Sequence[float]] = None) -> Dict:
+    with _one_thread():
+        return _evaluate_one(song, checkpoint, intensity, taus)
+
+
+def _evaluate_one(song, checkpoint: Path, intensity: float, taus: Optional[Sequence[float]]) -> Dict:
     try:
         ckpt = checkpoints.load_checkpoint(checkpoint)
         env = _env_for(song, ckpt.config, intensity)
@@ -95,28 +116,27 @@ def intensity_sweep(song, checkpoint: Path, levels: Sequence[float] = SWEEP) -> 
     except checkpoints.CheckpointError as error:
         raise EvalError(str(error)) from None
     rows = []
-    for c in levels:
-        env = _env_for(song, ckpt.config, float(c))
-        policy = checkpoints.load_policy(checkpoint, env)
-        result = rollout.rollout(env, policy, seed=0)
-        written = {(t, k): int(v) for t, k in zip(*np.nonzero(env.task.targets.onset_velocity)) for v in [env.task.targets.onset_velocity[t, k]]}
-        ref = metrics.onsets_of(metrics.notes_of(result.reference_midi()))
-        perf = metrics.onsets_of(metrics.notes_of(result.performance_midi()))
-        scores = metrics.onset_metrics(ref, perf)
-        realised, base = [], []
-        cells = {}
-        for frame, key, velocity in ref:
-            cells.setdefault((frame, key), []).append(written[(frame, key)])
-        for frame, key, velocity in perf:
-            if cells.get((frame, key)):
-                base.append(cells[(frame, key)].pop(0))
-                realised.append(velocity)
-        achieved = float(np.mean(realised) / np.mean(base)) if realised else None
-        rows.append({"commanded": float(c), "achieved": achieved, "velocity_f1": scores["velocity_f1"],
-                     "matched_onsets": scores["matched_onsets"]})
+    with _one_thread():
+        for c in levels:
+            rows.append(_sweep_level(song, checkpoint, ckpt, float(c)))
     pairs = [(r["commanded"], r["achieved"]) for r in rows if r["achieved"] is not None]
     slope = float(np.polyfit(*zip(*pairs), 1)[0]) if len(pairs) >= 2 else None
     return {"checkpoint": str(checkpoint), "song": song.name, "rows": rows, "slope": slope}
+
+
+def _sweep_level(song, checkpoint: Path, ckpt, c: float) -> Dict:
+    """One rollout at commanded intensity c; achieved = mean realised / mean written velocity."""
+    env = _env_for(song, ckpt.config, c)
+    result = rollout.rollout(env, checkpoints.load_policy(checkpoint, env), seed=0)
+    onset_velocity = env.task.targets.onset_velocity
+    ref = metrics.onsets_of(metrics.notes_of(result.reference_midi()))
+    perf = metrics.onsets_of(metrics.notes_of(result.performance_midi()))
+    scores = metrics.onset_metrics(ref, perf)
+    # Match as the metrics do, but pair each realised velocity with the *written* one.
+    written = metrics.match_onsets([(f, k, int(onset_velocity[f, k])) for f, k, _ in ref], perf)
+    achieved = float(np.mean([v for _, v in written]) / np.mean([g for g, _ in written])) if written else None
+    return {"commanded": c, "achieved": achieved, "velocity_f1": scores["velocity_f1"],
+            "matched_onsets": scores["matched_onsets"]}
 
 
 def format_sweep(sweep: Dict) -> str:

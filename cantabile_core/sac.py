@@ -108,18 +108,18 @@ class SparseBatch:
 class ObservationSplit:
     """Which observation columns are sparse (look-ahead goals) and which dense."""
 
-    def __init__(self, obs_dim: int, sparse_columns: Sequence[int]):
+    def __init__(self, obs_dim: int, sparse_columns: Sequence[int], device: str = "cpu"):
         self.obs_dim = obs_dim
         sparse = np.zeros(obs_dim, dtype=bool)
         sparse[np.asarray(list(sparse_columns), dtype=np.int64)] = True
-        self.sparse_idx = torch.as_tensor(np.flatnonzero(sparse))
-        self.dense_idx = torch.as_tensor(np.flatnonzero(~sparse))
+        self.sparse_idx = torch.as_tensor(np.flatnonzero(sparse), device=device)
+        self.dense_idx = torch.as_tensor(np.flatnonzero(~sparse), device=device)
 
     def split(self, obs: torch.Tensor) -> SparseBatch:
         sparse = obs.index_select(1, self.sparse_idx)
         rows, cols = torch.nonzero(sparse, as_tuple=True)
         counts = torch.bincount(rows, minlength=obs.shape[0])
-        offsets = torch.zeros(obs.shape[0], dtype=torch.long)
+        offsets = torch.zeros(obs.shape[0], dtype=torch.long, device=obs.device)
         offsets[1:] = torch.cumsum(counts, 0)[:-1]
         return SparseBatch(obs.index_select(1, self.dense_idx), cols, sparse[rows, cols], offsets, obs)
 
@@ -151,7 +151,8 @@ class InputLayer(nn.Module):
         """The (members, in, out) weight, whatever the layout."""
         if self.split is None:
             return self.weight.detach()
-        full = torch.empty(self.members, self.obs_dim + self.dense_weight.shape[1] - len(self.split.dense_idx), self.out_dim)
+        full = torch.empty(self.members, self.obs_dim + self.dense_weight.shape[1] - len(self.split.dense_idx), self.out_dim,
+                           device=self.dense_weight.device)
         n_dense = len(self.split.dense_idx)
         full[:, self.split.dense_idx] = self.dense_weight.detach()[:, :n_dense]
         full[:, self.obs_dim :] = self.dense_weight.detach()[:, n_dense:]
@@ -305,9 +306,9 @@ def copy_weights(source: nn.Module, target: nn.Module) -> None:
 
 def export_actor_state(actor: "Actor") -> Dict[str, torch.Tensor]:
     """The actor's state in the plain dense layout, whatever layout it trains in."""
-    state = {k: v.detach().clone() for k, v in actor.state_dict().items() if not k.startswith("net.input.")}
-    state["net.input.weight"] = actor.net.input.full_weight().clone()
-    state["net.input.bias"] = actor.net.input.bias.detach().clone()
+    state = {k: v.detach().cpu().clone() for k, v in actor.state_dict().items() if not k.startswith("net.input.")}
+    state["net.input.weight"] = actor.net.input.full_weight().cpu().clone()
+    state["net.input.bias"] = actor.net.input.bias.detach().cpu().clone()
     return state
 
 
@@ -350,7 +351,8 @@ class SACLearner:
         self.device = torch.device(device)
         torch.manual_seed(seed)
         self.extra_dim = extra_dim
-        self.split = ObservationSplit(obs_dim, sparse_columns) if (self.options.sparse_first_layer and len(sparse_columns)) else None
+        self.split = (ObservationSplit(obs_dim, sparse_columns, device)
+                      if (self.options.sparse_first_layer and len(sparse_columns)) else None)
         fused = self.options.fused_critic
         self.actor = Actor(obs_dim, act_dim, low, high, self.config, self.split, extra_dim).to(self.device)
         self.critic = Critics(obs_dim, extra_dim + act_dim, self.config, self.split, fused).to(self.device)

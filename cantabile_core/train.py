@@ -332,6 +332,11 @@ class Trainer:
             low, high = env.action_low, env.action_high
         layout = env.observation_layout
         sparse_columns = self._sparse_columns(layout)
+        saved = _train_state_dir(self.out)
+        if saved is not None:  # a resumed run keeps the layout its learner state was saved in
+            previous = json.loads((saved / "state.json").read_text())["config"].get("learner")
+            if previous:
+                config.learner = sac_lib.LearnerOptions(**previous)
         self.learner = sac_lib.SACLearner(
             env.observation_dim, env.action_dim, low, high, config.sac, config.learner,
             sparse_columns, extra_dim, str(self.device), config.seed,

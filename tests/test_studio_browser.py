@@ -118,6 +118,12 @@ def studio(tmp_path_factory):
             pytest.fail(f"cantabile-studio did not come up (rc={proc.poll()}):\n{''.join(output[-60:])}")
     assert found["url"] == f"http://127.0.0.1:{port}/"
     server = StudioProcess(proc, found["url"], output)
+    # The line is printed just before uvicorn binds the port: wait until it answers.
+    try:
+        wait_until(lambda: server.api("/api/state", timeout=5), 60, interval=0.2, what="the studio to answer")
+    except AssertionError:
+        _stop(proc)
+        raise
     try:
         yield server
     finally:
@@ -258,7 +264,9 @@ def test_page_loads_and_scene_draws(page, studio, artifacts_dir):
     set_speed(page, studio, 1.0)
     restart(page, studio)
 
+    t0 = time.monotonic()
     canvas = wait_until(lambda: scene_canvas(page), 60, interval=1, what="the viser canvas")
+    print(f"viser canvas after {time.monotonic() - t0:.1f} s")
 
     def drawn():
         png = canvas.screenshot()
@@ -266,6 +274,7 @@ def test_page_loads_and_scene_draws(page, studio, artifacts_dir):
         return (std > 15 and colours > 200 and dark > 0.002) and (png, std, colours, dark)
 
     png, std, colours, dark = wait_until(drawn, 60, interval=2, what="the 3D scene to draw (non-blank canvas)")
+    print(f"scene drawn after {time.monotonic() - t0:.1f} s")
     (artifacts_dir / "studio_scene.png").write_bytes(png)
     viewer_png = page.locator("#viewer").screenshot(path=str(artifacts_dir / "studio_viewer.png"))
     v_std, v_colours, _ = image_stats(viewer_png)
@@ -520,14 +529,18 @@ def test_two_tabs_show_the_same_performance(page, browser, studio, artifacts_dir
         for p in (page, second):
             assert p.input_value("#song") == SONG
             wait_until(lambda: p.evaluate("view.generation") == generation, 10, what="both tabs on the same run")
+        # Each tab's counter advances and catches up with the one live performance. (A tab
+        # lags the studio by a poll or two; more while software WebGL keeps its thread busy.)
         first_steps = [progress_step(p) for p in (page, second)]
-        time.sleep(2.5)
-        later_steps = [progress_step(p) for p in (page, second)]
         live = studio.api("/api/state")["step"]
-        print(f"tab steps {first_steps} -> {later_steps}; studio at {live}")
+        assert live < studio.api("/api/state")["steps"] - 100, "the song is about to end: the check needs it playing"
+        for p in (page, second):
+            wait_until(lambda: progress_step(p) >= live, 20, what=f"a tab to reach step {live}")
+        later_steps = [progress_step(p) for p in (page, second)]
+        print(f"tab steps {first_steps} -> {later_steps}; studio was at {live}")
         for a, b in zip(first_steps, later_steps):
             assert b > a, f"step counter did not advance: {first_steps} -> {later_steps}"
-        assert abs(later_steps[0] - later_steps[1]) <= 30, later_steps
+        assert all(p.evaluate("view.generation") == generation for p in (page, second))
         second.screenshot(path=str(artifacts_dir / "studio_second_tab.png"), full_page=True)
         assert not second.errors, second.errors
     finally:

@@ -1,0 +1,52 @@
+"""The shipped checkpoints load, and `cantabile eval` reproduces RESULTS.md exactly."""
+
+import json
+import math
+import re
+from pathlib import Path
+
+import pytest
+
+from cantabile_core import checkpoints, evaluation, songs
+from cantabile_core import constants as C
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def embedded():
+    text = (ROOT / "RESULTS.md").read_text()
+    match = re.search(r"<!-- results-json\n(.*)\n-->", text, re.S)
+    assert match, "RESULTS.md lost its embedded numbers; run python scripts/results.py"
+    return json.loads(match.group(1))
+
+
+def same(a, b):
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (math.isnan(a) and math.isnan(b))
+    return a == b
+
+
+def test_every_shipped_checkpoint_is_in_results_and_loads():
+    data = embedded()
+    listed = {row["checkpoint"] for block in data["songs"].values() for row in block["rows"]}
+    on_disk = {str(d.relative_to(ROOT)) for d in (ROOT / "checkpoints").glob("*/*") if checkpoints.is_checkpoint(d)}
+    assert listed == on_disk
+    for path in on_disk:
+        ckpt = checkpoints.load_checkpoint(ROOT / path)
+        assert (ROOT / path / "policy.safetensors").stat().st_size < 10 * 2**20
+
+
+@pytest.mark.parametrize("song_name", sorted(embedded()["songs"]))
+def test_eval_reproduces_results_exactly(song_name):
+    block = embedded()["songs"][song_name]
+    song = songs.load(song_name)
+    for expected in block["rows"]:
+        row = evaluation.evaluate_one(song, ROOT / expected["checkpoint"], taus=C.TAU_TABLE)
+        for key in ("note_f1", "onset_f1", "velocity_mae", "velocity_f1", "mel_l2", "loudness_corr",
+                    "executed_onsets", "matched_onsets", "steps"):
+            assert same(row[key], expected[key]), (expected["checkpoint"], key, row[key], expected[key])
+        for tau in C.TAU_TABLE:
+            assert same(row[f"velocity_f1@{tau:g}"], expected[f"velocity_f1@{tau:g}"])
+    for sweep in block["sweeps"]:
+        again = evaluation.intensity_sweep(song, ROOT / sweep["checkpoint"])
+        assert again["rows"] == sweep["rows"]
