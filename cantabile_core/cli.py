@@ -102,7 +102,8 @@ def cmd_rollout(args) -> int:
 
     song = _load_song(args.song)
     if not song.has_fingering:
-        print(f"note: {song.name} carries no fingering; the fingering reward is disabled for it", file=sys.stderr)
+        print(f"note: {song.name} carries no fingering labels; the label-based fingering reward is disabled for it "
+              "and fingering is discovered by optimal transport instead", file=sys.stderr)
     try:
         env = env_lib.CantabileEnv(song, env_lib.TaskConfig(intensity=args.intensity), seed=args.seed)
     except ValueError as error:

@@ -25,7 +25,7 @@ from mujoco_utils import composer_utils
 from robopianist.suite.tasks import piano_with_shadow_hands
 
 from cantabile_core import constants as C
-from cantabile_core import rewards, sensing, songs
+from cantabile_core import fingering, rewards, sensing, songs
 
 
 @dataclass
@@ -40,15 +40,23 @@ class TaskConfig:
     intensity: float = C.INTENSITY_DEFAULT
     intensity_randomization: bool = False
     disable_fingering_reward: bool = False
+    fingering: str = "auto"
+    """labels (the score's), ot (discovered by assignment, `fingering.py`), or auto:
+    labels when the song has them, else ot"""
     gravity_compensation: bool = True
     reduced_action_space: bool = True
     primitive_fingertip_collisions: bool = True
     change_color_on_activation: bool = True
 
     def __post_init__(self) -> None:
+        if self.fingering not in FINGERING_MODES:
+            raise ValueError(f"unknown fingering {self.fingering!r}; valid: {', '.join(FINGERING_MODES)}")
         if self.n_vel_lookahead < 0:
             raise ValueError(f"n_vel_lookahead must be >= 0, got {self.n_vel_lookahead}")
         check_intensity(self.intensity)
+
+
+FINGERING_MODES = ("auto", "labels", "ot")
 
 
 def check_intensity(c: float) -> float:
@@ -73,10 +81,18 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
         self._config = config if config is not None else TaskConfig()
         self._intensity = self._config.intensity
         self._rng = np.random.RandomState(0)
+        mode = self._config.fingering
+        if mode == "auto":
+            mode = "labels" if midi.has_fingering() else "ot"
+        if mode == "labels" and not midi.has_fingering():
+            raise ValueError("fingering='labels' but the song carries no fingering; use 'ot'")
+        self._ot = mode == "ot" and not self._config.disable_fingering_reward
+        self._ot_state = np.zeros(10)
+        self._ot_reward = 0.0
         super().__init__(
             midi=midi,
             n_steps_lookahead=self._config.n_note_lookahead,
-            disable_fingering_reward=self._config.disable_fingering_reward,
+            disable_fingering_reward=self._config.disable_fingering_reward or self._ot,
             gravity_compensation=self._config.gravity_compensation,
             reduced_action_space=self._config.reduced_action_space,
             primitive_fingertip_collisions=self._config.primitive_fingertip_collisions,
@@ -92,6 +108,8 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
 
     def _set_rewards(self) -> None:
         super()._set_rewards()
+        if self._ot:  # replaces the label-based fingering term (RoboPianist adds none here)
+            self._reward_fn.add("fingering_reward", self._compute_ot_fingering_reward)
         self._reward_fn.add("velocity_reward", lambda physics: self._config.lambda_vel * self._r_vel)
         self._reward_fn.add("onset_reward", lambda physics: self._config.lambda_onset * self._r_onset)
 
@@ -100,6 +118,47 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
         velocity_goal = observable.Generic(lambda physics: self._velocity_goal)
         velocity_goal.enabled = True
         self._task_observables["velocity_goal"] = velocity_goal
+        if self._ot:  # the fingering observation carries the current assignment
+            assignment = observable.Generic(lambda physics: self._ot_state)
+            assignment.enabled = True
+            self._task_observables["fingering"] = assignment
+
+    # Discovered fingering.
+
+    def _fingertips(self, physics) -> np.ndarray:
+        return np.concatenate([physics.bind(h.fingertip_sites).xpos for h in (self.right_hand, self.left_hand)])
+
+    def _key_targets(self, physics, keys) -> np.ndarray:
+        """Where a fingertip should be on each key: RoboPianist's point on the key's top."""
+        points = []
+        for key in keys:
+            geom = physics.bind(self.piano.keys[key].geom[0])
+            p = geom.xpos.copy()
+            p[-1] += 0.5 * geom.size[2]
+            p[0] += 0.35 * geom.size[0]
+            points.append(p)
+        return np.array(points).reshape(-1, 3)
+
+    def _assign(self, physics, t: int):
+        if t >= len(self._notes):
+            return [], np.zeros(0)
+        keys = sorted({note.key for note in self._notes[t]})
+        tips, targets = self._fingertips(physics), self._key_targets(physics, keys)
+        pairs = fingering.assign(tips, targets)
+        distances = np.array([np.linalg.norm(tips[f] - targets[k]) for k, f in pairs])
+        return [(keys[k], f) for k, f in pairs], distances
+
+    def _compute_ot_fingering_reward(self, physics) -> float:
+        _, distances = self._assign(physics, self._t_idx - 1)
+        self._ot_reward = fingering.ot_reward(distances)
+        return self._ot_reward
+
+    def _update_ot_state(self, physics) -> None:
+        pairs, _ = self._assign(physics, self._t_idx)
+        state = np.zeros(10)
+        for _, finger in pairs:
+            state[finger] = 1.0
+        self._ot_state = state
 
     def _reset_dynamics_state(self) -> None:
         self._r_vel = 0.0
@@ -118,6 +177,8 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
             self._intensity = float(self._rng.uniform(C.INTENSITY_MIN, C.INTENSITY_MAX))
         self._sensor.bind(physics, self.piano.joints)
         self._reset_dynamics_state()
+        if self._ot:
+            self._update_ot_state(physics)
 
     def before_step(self, physics, action, random_state) -> None:
         super().before_step(physics, action, random_state)
@@ -139,6 +200,8 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
         self._r_vel = rewards.velocity_reward(self._pressed, self._step_targets)
         self._r_onset = rewards.onset_reward(self._pressed, self._step_targets)
         self._update_velocity_goal(self._t_idx)
+        if self._ot:
+            self._update_ot_state(physics)
 
     def _update_velocity_goal(self, t: int) -> None:
         """Look-ahead rows t..t+n_vel of g_cmd / 127 (zeros past the end of the song)."""
@@ -188,8 +251,15 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
 
     @property
     def event_terms(self) -> Dict[str, float]:
-        """Raw (unweighted) r_vel and r_onset of the last step."""
-        return {"r_vel": self._r_vel, "r_onset": self._r_onset}
+        """Raw (unweighted) r_vel and r_onset of the last step (and r_ot when fingering is discovered)."""
+        terms = {"r_vel": self._r_vel, "r_onset": self._r_onset}
+        if self._ot:
+            terms["r_ot_fingering"] = self._ot_reward
+        return terms
+
+    @property
+    def fingering_mode(self) -> str:
+        return "ot" if self._ot else ("labels" if not self._disable_fingering_reward else "none")
 
 
 # Observation keys in the order the flat vector concatenates them.

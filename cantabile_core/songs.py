@@ -105,7 +105,7 @@ def dynamics_curve(dynamics: Sequence[dict], hairpins: Sequence[dict]):
 
     Marks hold until the next mark. A hairpin interpolates linearly from the level in
     force at its start to the level of the first mark at or after its end; with no such
-    mark, one dynamic step up (cresc) or down (dim).
+    mark, or one that goes against the hairpin, one dynamic step up (cresc) or down (dim).
     """
     marks = sorted((float(d["at"]), DYNAMIC_LEVELS[d["mark"]]) for d in dynamics)
     if not marks:
@@ -124,11 +124,11 @@ def dynamics_curve(dynamics: Sequence[dict], hairpins: Sequence[dict]):
         start, end = float(h["start"]), float(h["end"])
         begin_level = level_at(start)
         after = [lvl for at, lvl in marks if at >= end - 1e-9]
-        if after:
-            end_level = after[0]
-        else:
+        step = 1 if h["type"] == "cresc" else -1
+        end_level = after[0] if after else None
+        if end_level is None or (end_level - begin_level) * step <= 0:
+            # no marking after it, or one that goes the other way (e.g. a repeat back to p)
             i = levels.index(begin_level) if begin_level in levels else 0
-            step = 1 if h["type"] == "cresc" else -1
             end_level = levels[min(max(i + step, 0), len(levels) - 1)]
         ramps.append((start, end, begin_level, end_level))
 
@@ -308,11 +308,16 @@ def load(name_or_path: str) -> Song:
     pig = pig_songs()
     if text in pig:
         return _load_pig(text, pig[text])
-    if Path(text).suffix.lower() in MIDI_SUFFIXES or os.sep in text:
+    suffix = Path(text).suffix.lower()
+    if suffix in (".musicxml", ".xml", ".mxl"):
+        from cantabile_core.musicxml import load_musicxml
+
+        return load_musicxml(Path(text))
+    if suffix in MIDI_SUFFIXES or os.sep in text:
         return load_midi_path(Path(text))
     raise SongError(
         f"unknown song {text!r}; known songs: {', '.join(available())} "
-        f"(or a path to a .mid file)"
+        f"(or a path to a .mid or .musicxml/.mxl file)"
     )
 
 

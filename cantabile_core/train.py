@@ -78,7 +78,9 @@ class TrainConfig:
     """torch threads for the learner"""
     progress: bool = True
     hide_fingering: bool = False
-    """train as if the song had no fingering labels"""
+    """train as if the song had no fingering labels (then fingering is discovered)"""
+    fingering: str = "auto"
+    """labels | ot | auto (labels when the song has them, else ot)"""
     sac: sac_lib.SACConfig = field(default_factory=sac_lib.SACConfig)
     learner: sac_lib.LearnerOptions = field(default_factory=sac_lib.LearnerOptions)
 
@@ -114,7 +116,7 @@ class TrainConfig:
             lambda_vel=lambda_vel,
             lambda_onset=lambda_onset,
             intensity_randomization=self.intensity_randomization,
-            disable_fingering_reward=self.hide_fingering,
+            fingering=self.fingering,
         )
 
     def to_dict(self) -> dict:
@@ -382,7 +384,7 @@ class Trainer:
             "protocol": cfg.protocol,
             "budget_steps": cfg.steps,
             "intensity_randomization": cfg.intensity_randomization,
-            "fingering": "hidden" if cfg.hide_fingering else ("labels" if self.song.has_fingering else "none"),
+            "fingering": self.eval_env.task.fingering_mode + (" (labels hidden)" if cfg.hide_fingering else ""),
             "observation": {"dim": env.observation_dim, "layout": env.observation_layout},
             "action": {
                 "dim": env.action_dim, "names": env.action_names,

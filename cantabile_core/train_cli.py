@@ -27,6 +27,8 @@ def add_commands(sub) -> None:
     p.add_argument("--residual-mask", default="fingers", help="fingers | fingers+wrist | fingers+wrist+forearm")
     p.add_argument("--alpha", type=float, default=C.RESIDUAL_ALPHA, help="residual scale")
     p.add_argument("--hide-fingering", action="store_true", help="train as if the song had no fingering")
+    p.add_argument("--fingering", choices=("auto", "labels", "ot"), default="auto",
+                   help="the score's labels, or discovered by optimal transport (default: labels if the song has them)")
     p.add_argument("--device", default="auto")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--out", type=Path, required=True)
@@ -58,10 +60,11 @@ def cmd_train(args) -> int:
             seed=args.seed, intensity_randomization=args.intensity_randomization, base=args.base, utd=args.utd,
             workers=args.workers, concurrent=not args.sequential, eval_every=args.eval_every,
             checkpoint_every=args.checkpoint_every, residual_alpha=args.alpha, residual_mask=args.residual_mask,
-            device=args.device, progress=not args.no_progress, hide_fingering=args.hide_fingering, sac=sac_config,
+            device=args.device, progress=not args.no_progress, hide_fingering=args.hide_fingering,
+            fingering=args.fingering, sac=sac_config,
         )
-        if not song.has_fingering:
-            print(f"note: {song.name} carries no fingering; the fingering reward is disabled for it")
+        if (not song.has_fingering or args.hide_fingering) and args.fingering != "labels":
+            print(f"note: training {song.name} without fingering labels: fingering is discovered (--fingering ot)")
         out = train.train(config)
     except (train.TrainError, ValueError) as error:
         raise cli.UsageError(str(error)) from None

@@ -15,6 +15,7 @@ from cantabile_core import checkpoints, songs
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_DIR = REPO_ROOT / "checkpoints"
+UPLOAD_SUFFIXES = (".mid", ".musicxml", ".mxl")
 MAX_UPLOAD_BYTES = 2 * 2**20  # a long piano MIDI is ~100 kB; 2 MB leaves room and stops abuse
 _SAFE = re.compile(r"[^A-Za-z0-9_-]+")
 
@@ -52,34 +53,50 @@ class Library:
 
     # Songs.
 
+    def _upload_path(self, stem: str) -> Optional[Path]:
+        if _SAFE.sub("", stem) != stem:
+            return None
+        for suffix in UPLOAD_SUFFIXES:
+            path = self.uploads / f"{stem}{suffix}"
+            if path.is_file():
+                return path
+        return None
+
     def song_names(self) -> List[str]:
-        uploaded = sorted(f"upload:{p.stem}" for p in self.uploads.glob("*.mid"))
+        uploaded = sorted(f"upload:{p.stem}" for p in self.uploads.iterdir() if p.suffix in UPLOAD_SUFFIXES)
         return list(songs.BUNDLED) + uploaded
 
     def load_song(self, name: str) -> songs.Song:
         if name in songs.BUNDLED:
             return songs.load(name)
         if name.startswith("upload:"):
-            stem = name[len("upload:") :]
-            path = self.uploads / f"{stem}.mid"
-            if _SAFE.sub("", stem) == stem and path.is_file():
-                song = songs.load_midi_path(path)
-                return songs.Song(name, song.midi, f"uploaded MIDI ({stem})")
+            path = self._upload_path(name[len("upload:") :])
+            if path is not None:
+                song = songs.load(str(path))
+                return songs.Song(name, song.midi, f"uploaded {path.suffix[1:]} ({path.stem})")
         raise LibraryError(f"unknown song {name!r}; known songs: {', '.join(self.song_names())}")
 
     def store_upload(self, filename: str, data: bytes) -> str:
-        """Validates and stores an uploaded MIDI file; returns its song name."""
+        """Validates and stores an uploaded MIDI or MusicXML file; returns its song name."""
         if len(data) > MAX_UPLOAD_BYTES:
             raise LibraryError(f"file is {len(data)} bytes; the limit is {MAX_UPLOAD_BYTES} bytes")
         if not data:
             raise LibraryError("the uploaded file is empty")
-        if data[:4] != b"MThd":
-            raise LibraryError(f"{filename!r} is not a MIDI file (no 'MThd' header); upload a .mid file")
+        suffix = Path(filename).suffix.lower()
+        if data[:4] == b"MThd":
+            suffix = ".mid"
+        elif suffix == ".mxl" and data[:2] == b"PK":
+            pass
+        elif suffix in (".musicxml", ".xml") and data.lstrip()[:1] == b"<":
+            suffix = ".musicxml"
+        else:
+            raise LibraryError(f"{filename!r} is not a MIDI file (no 'MThd' header) or MusicXML score; "
+                               "upload a .mid, .musicxml or .mxl file")
         stem = (_SAFE.sub("_", Path(filename).stem)[:40] or "upload") + "-" + uuid.uuid4().hex[:6]
-        path = self.uploads / f"{stem}.mid"
+        path = self.uploads / f"{stem}{suffix}"
         path.write_bytes(data)
         try:
-            songs.load_midi_path(path)
+            songs.load(str(path))
         except songs.SongError as error:
             path.unlink()
             raise LibraryError(str(error).replace(str(path), filename).replace(path.name, filename)) from None
@@ -115,7 +132,7 @@ class Library:
         """What `cantabile train --song` needs for a studio song."""
         if song_name.startswith("upload:"):
             self.load_song(song_name)  # validates
-            return str(self.uploads / f"{song_name[len('upload:'):]}.mid")
+            return str(self._upload_path(song_name[len("upload:") :]))
         return song_name
 
     @staticmethod

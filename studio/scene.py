@@ -47,8 +47,10 @@ class PianoScene:
             dims = (2 * size[0] * 1.01, 2 * size[1] * 1.05, 2 * size[2] * 1.05)
             self._boxes.append(server.scene.add_box(f"/key_lights/{k}", color=COLORS["matched"], dimensions=dims, visible=False, cast_shadow=False))
         self._lit: Dict[int, str] = {}
-        server.initial_camera.position = (0.55, 0.0, 0.75)
-        server.initial_camera.look_at = (0.0, 0.0, 0.05)
+        # From behind and above the player (the hands reach in from +x), the keyboard across the view.
+        server.initial_camera.up = (0.0, 0.0, 1.0)
+        server.initial_camera.position = (0.95, 0.0, 0.75)
+        server.initial_camera.look_at = (0.05, 0.0, 0.05)
 
     def light(self, key: int, kind: str) -> None:
         self._lit[key] = kind

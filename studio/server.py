@@ -40,7 +40,8 @@ class Studio:
         self.library = Library(data_dir, checkpoint)
         self.jobs = JobManager(self.library.jobs_dir, max_jobs)
         self.viser = viser.ViserServer(host=host, port=viser_port or free_port(host), verbose=False)
-        self.viser.gui.configure_theme(control_layout="collapsible", show_logo=False, show_share_button=False)
+        self.viser.gui.configure_theme(show_logo=False, show_share_button=False)
+        self.viser.gui.main_panel.minimize()  # the page has its own controls; keep the scene clear
         self.lock = threading.RLock()
         self.session: Optional[LiveSession] = None
         self.renders = {}

@@ -105,4 +105,4 @@ def test_midi_without_fingering_says_so(tmp_path):
     pm.write(str(path))
     r = cantabile("rollout", "--song", path, "--out", tmp_path / "o")
     assert r.returncode == 0, r.stderr
-    assert "fingering reward is disabled" in r.stderr
+    assert "fingering reward is disabled" in r.stderr and "optimal transport" in r.stderr

@@ -160,3 +160,18 @@ def test_studio_command_rejects_bad_input(tmp_path):
     r = subprocess.run([sys.executable, "-m", "studio.server", "--song", "twinkle", "--checkpoint", str(tmp_path / "nope"),
                         "--data-dir", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2 and "no checkpoint" in r.stderr
+
+
+def test_musicxml_upload(client):
+    import sys
+
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_musicxml_fingering import ATTRS, TEMPO, note, score
+
+    xml = score([ATTRS + TEMPO + note("C", 5) + note("E", 5) + note("G", 5) + note("C", 6)]).encode()
+    r = client.post("/api/upload", files={"file": ("etude.musicxml", xml, "application/xml")})
+    assert r.status_code == 200, r.text
+    assert r.json()["info"]["notes"] == 4 and r.json()["song"].startswith("upload:etude")
+    bad = score([ATTRS + note("C", 9)]).encode()
+    r = client.post("/api/upload", files={"file": ("high.musicxml", bad, "application/xml")})
+    assert r.status_code == 400 and "transpose it by -12 semitones" in r.json()["error"]

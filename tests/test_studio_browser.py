@@ -228,12 +228,10 @@ def restart(page, studio) -> int:
     return generation
 
 
-def image_stats(png: bytes):
-    from PIL import Image
-
-    pixels = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+def image_stats(image):
+    pixels = np.asarray(image.convert("RGB"))
     colours = len(np.unique(pixels.reshape(-1, 3), axis=0))
-    dark = float((pixels.mean(axis=2) < 90).mean())
+    dark = float((pixels.mean(axis=2) < 90).mean())  # the piano and the hands, not the grid
     return float(pixels.std()), colours, dark
 
 
@@ -268,24 +266,47 @@ def test_page_loads_and_scene_draws(page, studio, artifacts_dir):
     canvas = wait_until(lambda: scene_canvas(page), 60, interval=1, what="the viser canvas")
     print(f"viser canvas after {time.monotonic() - t0:.1f} s")
 
-    def drawn():
-        png = canvas.screenshot()
-        std, colours, dark = image_stats(png)
-        return (std > 15 and colours > 200 and dark > 0.002) and (png, std, colours, dark)
+    # viser warns about software WebGL in a toast over the canvas; close it as a user would,
+    # so that only the 3D drawing is measured. (Grid lines alone are never darker than ~130.)
+    frame = page.locator("#viewer").element_handle().content_frame()
+    try:
+        frame.locator(".mantine-Notification-closeButton").first.click(timeout=10_000)
+        frame.locator(".mantine-Notification-root").first.wait_for(state="detached", timeout=10_000)
+    except sync_api.TimeoutError:
+        pass  # no warning (a real GPU) or it went by itself
+    viewer = page.locator("#viewer")
 
-    png, std, colours, dark = wait_until(drawn, 60, interval=2, what="the 3D scene to draw (non-blank canvas)")
+    def shot():
+        """A screenshot of the viewer element and, cut from it, of the 3D canvas."""
+        png = viewer.screenshot()
+        vb, cb = viewer.bounding_box(), canvas.bounding_box()
+        image = _rgb(png)
+        left, top = max(round(cb["x"] - vb["x"]), 0), max(round(cb["y"] - vb["y"]), 0)
+        crop = image.crop((left, top, min(left + round(cb["width"]), image.width),
+                           min(top + round(cb["height"]), image.height)))
+        assert crop.width > 100 and crop.height > 100, f"the 3D canvas is tiny: {cb}"
+        return png, crop
+
+    def drawn():
+        png, crop = shot()
+        std, colours, dark = image_stats(crop)
+        return (std > 15 and colours > 200 and dark > 0.005) and (png, crop, std, colours, dark)
+
+    png, crop, std, colours, dark = wait_until(drawn, 60, interval=1, what="the 3D scene to draw (non-blank canvas)")
     print(f"scene drawn after {time.monotonic() - t0:.1f} s")
-    (artifacts_dir / "studio_scene.png").write_bytes(png)
-    viewer_png = page.locator("#viewer").screenshot(path=str(artifacts_dir / "studio_viewer.png"))
-    v_std, v_colours, _ = image_stats(viewer_png)
+    (artifacts_dir / "studio_viewer.png").write_bytes(png)
+    crop.save(artifacts_dir / "studio_scene.png")
+    v_std, v_colours, _ = image_stats(_rgb(png))
     print(f"scene canvas: std {std:.1f}, {colours} colours, {dark:.1%} dark; viewer: std {v_std:.1f}, {v_colours} colours")
     assert v_std > 15 and v_colours > 200, "the viewer element looks blank"
 
     # The scene is live: the hands move while the policy plays.
-    time.sleep(3)
-    later = canvas.screenshot()
-    changed = float((np.asarray(_rgb(later)) != np.asarray(_rgb(png))).any(axis=2).mean())
-    print(f"scene pixels changed over 3 s of play: {changed:.2%}")
+    time.sleep(2)
+    _, later = shot()
+    if later.size != crop.size:
+        later = later.resize(crop.size)
+    changed = float((np.asarray(later) != np.asarray(crop)).any(axis=2).mean())
+    print(f"scene pixels changed over a few seconds of play: {changed:.2%}")
     page.screenshot(path=str(artifacts_dir / "studio.png"), full_page=True)
     assert changed > 0.001, "the 3D scene did not change while the performance played"
     assert progress_step(page) > 0
@@ -365,8 +386,9 @@ def test_velocity_response_to_intensity(page, studio, artifacts_dir):
         for c in (0.5, 1.5):
             set_intensity(page, studio, c)
             generation = restart(page, studio)
-            wait_until(lambda: "(finished)" in page.inner_text("#progress"), 90, interval=0.5,
-                       what=f"the song to finish at c={c}")
+            wait_until(lambda: page.evaluate(f"view.state.generation === {generation} && view.state.finished"), 90,
+                       interval=0.5, what=f"the song to finish at c={c}")
+            assert "(finished)" in page.inner_text("#progress")
             roll = studio.api("/api/roll")
             assert roll["generation"] == generation and roll["step"] == roll["steps"]
             onsets = roll["onsets"]
@@ -383,8 +405,11 @@ def test_velocity_response_to_intensity(page, studio, artifacts_dir):
             for o in matched:
                 assert o["target"] == commanded(notes[(o["step"], o["key"])]["written"], c)
             achieved = np.mean([o["velocity"] for o in matched]) if matched else None
-            shown = wait_until(lambda: (t := page.inner_text("#achieved-loudness")) and t, 5)
-            assert shown == (f"{achieved:.1f}" if matched else "–")
+            shown = page.inner_text("#achieved-loudness")
+            if matched:
+                assert float(shown) == pytest.approx(achieved, abs=0.051), shown
+            else:
+                assert shown == "–", shown
             windows[c] = {
                 "onsets": len(onsets), "matched": len(matched),
                 "mean_velocity_all": float(np.mean([o["velocity"] for o in onsets])) if onsets else None,
@@ -415,6 +440,14 @@ def test_audio_renders_and_plays(page, studio):
     }"""), 60, interval=0.5, what="#audio-reference to load")
     steps = studio.api("/api/state")["steps"]
     assert reference >= steps * DT * 0.95, f"the reference ({reference:.1f} s) is shorter than the song"
+    # The reference player can seek (a user drags its position bar).
+    seek = page.evaluate("""async (to) => {
+        const a = document.getElementById("audio-reference");
+        a.currentTime = to;
+        await new Promise((r) => setTimeout(r, 500));
+        return a.currentTime;
+    }""", reference / 2)
+    assert seek == pytest.approx(reference / 2, abs=0.5), f"the reference player did not seek: at {seek} s"
     result = page.evaluate("""async () => {
         const a = document.getElementById("audio-performance");
         try { await a.play(); } catch (e) { return { error: String(e) }; }

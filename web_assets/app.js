@@ -198,12 +198,21 @@ function hover(event) {
 
 // --- Audio ---------------------------------------------------------------------------
 
+// The WAVs are fetched whole and played from blob URLs: /api/audio/* answers without
+// range support, so an <audio> pointed at it directly cannot seek.
 async function loadAudio() {
   try {
     await api("/api/render", { json: {} });
     const stamp = Date.now();
-    $("audio-performance").src = `/api/audio/performance.wav?t=${stamp}`;
-    $("audio-reference").src = `/api/audio/reference.wav?t=${stamp}`;
+    for (const [id, which] of [["audio-performance", "performance.wav"], ["audio-reference", "reference.wav"]]) {
+      const response = await fetch(`/api/audio/${which}?t=${stamp}`);
+      if (!response.ok) throw new Error(`${which}: ${response.status} ${response.statusText}`);
+      const url = URL.createObjectURL(await response.blob());
+      const el = $(id);
+      if (el.dataset.blob) URL.revokeObjectURL(el.dataset.blob);
+      el.dataset.blob = url;
+      el.src = url;
+    }
     say("audio rendered");
   } catch (e) { say(e.message, true); }
 }
