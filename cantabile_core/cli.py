@@ -143,13 +143,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=cmd_rollout)
 
-    try:
-        from cantabile_core import train_cli
+    from cantabile_core import sweep_cli, train_cli
 
-        train_cli.add_commands(sub)
-    except ImportError as error:
-        if "train_cli" not in str(error):
-            raise
+    train_cli.add_commands(sub)
+    sweep_cli.add_commands(sub)
     return parser
 
 

@@ -246,7 +246,10 @@ def _worker_main(config, worker, base_state, episode, shared, version, lock, all
         sim = Simulator(config, worker, base_state, episode)
         seen_version = -1
         chunk: List[dict] = []
+        parent = os.getppid()
         while not stop.is_set():
+            if os.getppid() != parent:  # the learner died (e.g. kill -9): do not linger
+                return
             if version.value != seen_version:
                 with lock:
                     seen_version = version.value
@@ -288,6 +291,19 @@ def _swap_in(tmp: Path, final: Path) -> None:
         shutil.rmtree(old)
 
 
+def _exclusive_lock(out: Path):
+    """One trainer per run directory: a second one (an orphan, a double click) fails fast."""
+    import fcntl
+
+    handle = open(out / ".train.lock", "a+")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise TrainError(f"{out} is being trained by another process; wait for it or use another --out") from None
+    return handle
+
+
 def _train_state_dir(out: Path) -> Optional[Path]:
     for candidate in (out / "train_state", out / "train_state.old"):
         if (candidate / "state.json").is_file():
@@ -316,6 +332,7 @@ class Trainer:
         torch.set_num_threads(config.threads)
         self.out = config.out
         self.out.mkdir(parents=True, exist_ok=True)
+        self._lock = _exclusive_lock(self.out)
         self.song = load_song(config)
         self.eval_env = CantabileEnv(self.song, config.task_config(), seed=config.seed)
         env = self.eval_env

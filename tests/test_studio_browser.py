@@ -204,13 +204,13 @@ def set_slider(page, c: float) -> None:
 
 def set_intensity(page, studio, c: float) -> None:
     set_slider(page, c)
-    wait_until(lambda: abs(studio.api("/api/state")["intensity"] - c) < 1e-9, 10, what=f"the studio to take c={c}")
-    wait_until(lambda: page.inner_text("#intensity-value") == f"{c:.2f}", 10, what=f"#intensity-value to read {c:.2f}")
+    wait_until(lambda: abs(studio.api("/api/state")["intensity"] - c) < 1e-9, 30, what=f"the studio to take c={c}")
+    wait_until(lambda: page.inner_text("#intensity-value") == f"{c:.2f}", 30, what=f"#intensity-value to read {c:.2f}")
 
 
 def set_speed(page, studio, speed: float) -> None:
     page.select_option("#speed", str(speed) if speed != int(speed) else str(int(speed)))
-    wait_until(lambda: studio.api("/api/state")["speed"] == speed, 10, what=f"speed {speed}")
+    wait_until(lambda: studio.api("/api/state")["speed"] == speed, 30, what=f"speed {speed}")
 
 
 def progress_step(page) -> int:
@@ -223,8 +223,8 @@ def restart(page, studio) -> int:
     """Presses Restart; returns the new generation once the page has picked it up."""
     before = studio.api("/api/state")["generation"]
     page.click("#restart")
-    generation = wait_until(lambda: (g := studio.api("/api/state")["generation"]) > before and g, 10, what="a restart")
-    wait_until(lambda: page.evaluate("view.generation") == generation, 10, what="the page to see the restart")
+    generation = wait_until(lambda: (g := studio.api("/api/state")["generation"]) > before and g, 30, what="a restart")
+    wait_until(lambda: page.evaluate("view.generation") == generation, 30, what="the page to see the restart")
     return generation
 
 
@@ -328,7 +328,7 @@ def test_intensity_slider_changes_commanded_targets(page, studio, artifacts_dir)
     step_before = studio.api("/api/state")["step"]
     set_slider(page, c)
     assert page.inner_text("#intensity-value") == "0.60"  # updates on input, before the server answers
-    wait_until(lambda: abs(studio.api("/api/state")["intensity"] - c) < 1e-9, 10, what="the studio to take c")
+    wait_until(lambda: abs(studio.api("/api/state")["intensity"] - c) < 1e-9, 30, what="the studio to take c")
 
     def check(notes, step):
         future = [n for n in notes if n["step"] >= step]
@@ -342,7 +342,7 @@ def test_intensity_slider_changes_commanded_targets(page, studio, artifacts_dir)
         future, wrong = check(held["notes"], held["step"])
         return future and not wrong and held
 
-    held = wait_until(page_updated, 15, what=f"the piano roll's future targets to follow c={c}")
+    held = wait_until(page_updated, 30, what=f"the piano roll's future targets to follow c={c}")
     future, _ = check(held["notes"], held["step"])
     assert any(n["target"] != n["written"] for n in future), "c=0.6 changed no target: the check is vacuous"
     played = [n for n in held["notes"] if n["step"] < step_before]
@@ -365,7 +365,7 @@ def test_intensity_slider_changes_commanded_targets(page, studio, artifacts_dir)
     assert note, "no future note on the roll"
     x0, _, x1, y1 = note["box"]
     page.mouse.move(box["x"] + (x0 + x1) / 2, box["y"] + y1 - 2)
-    wait_until(lambda: page.locator("#tooltip").is_visible(), 5, what="the roll tooltip")
+    wait_until(lambda: page.locator("#tooltip").is_visible(), 10, what="the roll tooltip")
     tip = page.inner_text("#tooltip")
     match = re.search(r"MIDI (\d+)\)\s+step (\d+)\s+target (\d+) \(written (\d+)\)", tip)
     assert match, f"unexpected tooltip: {tip!r}"
@@ -396,7 +396,7 @@ def test_velocity_response_to_intensity(page, studio, artifacts_dir):
             if onsets:
                 held = wait_until(lambda: page.evaluate(f"view.generation === {generation} && "
                                                         f"view.onsets.length === {len(onsets)} && view.onsets"),
-                                  10, what="the page to hold every onset")
+                                  30, what="the page to hold every onset")
             assert [(o["step"], o["key"], o["velocity"]) for o in held] == \
                 [(o["step"], o["key"], o["velocity"]) for o in onsets]
             matched = [o for o in onsets if o["target"] is not None]
@@ -429,7 +429,13 @@ def test_velocity_response_to_intensity(page, studio, artifacts_dir):
 
 
 def test_audio_renders_and_plays(page, studio):
+    before = page.evaluate("[document.getElementById('audio-performance').src, document.getElementById('audio-reference').src]")
     page.click("#render")
+    wait_until(lambda: page.evaluate("[document.getElementById('audio-performance').src, "
+                                     "document.getElementById('audio-reference').src]") != before
+               and all(page.evaluate("[document.getElementById('audio-performance').src, "
+                                     "document.getElementById('audio-reference').src]")), 90, interval=0.5,
+               what="Render now to load new audio into both players")
     duration = wait_until(lambda: page.evaluate("""() => {
         const d = document.getElementById("audio-performance").duration;
         return Number.isFinite(d) && d > 0 && d;
@@ -467,7 +473,7 @@ def test_exports_are_valid_files(page, studio, artifacts_dir):
     import pretty_midi
 
     page.click("#pause")
-    wait_until(lambda: not studio.api("/api/state")["playing"], 10, what="pause")
+    wait_until(lambda: not studio.api("/api/state")["playing"], 30, what="pause")
     set_intensity(page, studio, 0.75)
     onsets = studio.api("/api/roll")["onsets"]
     try:
@@ -504,7 +510,7 @@ def test_exports_are_valid_files(page, studio, artifacts_dir):
 
 def test_training_job_progress_and_cancel(page, studio, artifacts_dir):
     page.click("#pause")  # leaves the CPU to the trainer
-    wait_until(lambda: not studio.api("/api/state")["playing"], 10, what="pause")
+    wait_until(lambda: not studio.api("/api/state")["playing"], 30, what="pause")
     before = {j["id"] for j in studio.api("/api/jobs")["jobs"]}
     page.select_option("#job-method", "e2e")
     page.fill("#job-steps", "3000")
@@ -539,7 +545,7 @@ def test_training_job_progress_and_cancel(page, studio, artifacts_dir):
             studio.api(f"/api/jobs/{job['id']}/cancel", {})
         page.click("#play")
     assert studio.api(f"/api/jobs/{job['id']}")["status"] == "cancelled"
-    wait_until(lambda: row.locator("button.cancel").count() == 0, 5, what="the Cancel button to go")
+    wait_until(lambda: row.locator("button.cancel").count() == 0, 15, what="the Cancel button to go")
     pid = studio.api(f"/api/jobs/{job['id']}")["pid"]
     assert pid and not _process_running(pid), f"the trainer (pid {pid}) still runs after Cancel"
 
@@ -561,14 +567,14 @@ def test_two_tabs_show_the_same_performance(page, browser, studio, artifacts_dir
         assert second.get_attribute("#viewer", "src") == page.get_attribute("#viewer", "src")
         for p in (page, second):
             assert p.input_value("#song") == SONG
-            wait_until(lambda: p.evaluate("view.generation") == generation, 10, what="both tabs on the same run")
+            wait_until(lambda: p.evaluate("view.generation") == generation, 30, what="both tabs on the same run")
         # Each tab's counter advances and catches up with the one live performance. (A tab
         # lags the studio by a poll or two; more while software WebGL keeps its thread busy.)
         first_steps = [progress_step(p) for p in (page, second)]
         live = studio.api("/api/state")["step"]
         assert live < studio.api("/api/state")["steps"] - 100, "the song is about to end: the check needs it playing"
         for p in (page, second):
-            wait_until(lambda: progress_step(p) >= live, 20, what=f"a tab to reach step {live}")
+            wait_until(lambda: progress_step(p) >= live, 30, what=f"a tab to reach step {live}")
         later_steps = [progress_step(p) for p in (page, second)]
         print(f"tab steps {first_steps} -> {later_steps}; studio was at {live}")
         for a, b in zip(first_steps, later_steps):

@@ -200,21 +200,28 @@ function hover(event) {
 
 // The WAVs are fetched whole and played from blob URLs: /api/audio/* answers without
 // range support, so an <audio> pointed at it directly cannot seek.
+// Only the latest request sets the players (the automatic render at the end of a song
+// and a press of "Render now" may overlap; a late older answer would reset the players).
 async function loadAudio() {
+  const token = (view.audioToken = (view.audioToken || 0) + 1);
   try {
     await api("/api/render", { json: {} });
     const stamp = Date.now();
-    for (const [id, which] of [["audio-performance", "performance.wav"], ["audio-reference", "reference.wav"]]) {
+    const blobs = [];
+    for (const which of ["performance.wav", "reference.wav"]) {
       const response = await fetch(`/api/audio/${which}?t=${stamp}`);
       if (!response.ok) throw new Error(`${which}: ${response.status} ${response.statusText}`);
-      const url = URL.createObjectURL(await response.blob());
+      blobs.push(await response.blob());
+    }
+    if (token !== view.audioToken) return;
+    ["audio-performance", "audio-reference"].forEach((id, i) => {
       const el = $(id);
       if (el.dataset.blob) URL.revokeObjectURL(el.dataset.blob);
-      el.dataset.blob = url;
-      el.src = url;
-    }
+      el.dataset.blob = URL.createObjectURL(blobs[i]);
+      el.src = el.dataset.blob;
+    });
     say("audio rendered");
-  } catch (e) { say(e.message, true); }
+  } catch (e) { if (token === view.audioToken) say(e.message, true); }
 }
 
 // --- Jobs ----------------------------------------------------------------------------
