@@ -79,6 +79,14 @@ class JobManager:
     def _read(self, job_id: str) -> Dict:
         return json.loads(self._path(job_id).read_text())
 
+    def _finished(self, job: Dict) -> bool:
+        """Whether a job's checkpoint reached its budget (how an adopted job's end is judged)."""
+        run = self.dir / job["id"] / "run"
+        try:
+            return checkpoints.load_checkpoint(run).config["steps"] >= job["steps"]
+        except checkpoints.CheckpointError:
+            return False
+
     def _recover(self) -> None:
         """Jobs that were running when a previous studio stopped: failed, unless still alive."""
         for record in self.dir.glob("*/job.json"):
@@ -87,6 +95,10 @@ class JobManager:
             except json.JSONDecodeError:
                 continue
             if job["status"] == "running" and not _alive(job.get("pid")):
+                if self._finished(job):
+                    job.update(status="done", finished=time.time())
+                    self._write(job)
+                    continue
                 job.update(status="failed", finished=time.time(),
                            error="the studio stopped while this job ran; its last checkpoint is kept",
                            log_tail=tail(record.parent / "train.log"))
@@ -142,7 +154,7 @@ class JobManager:
                 raise JobError(f"no job {job_id!r}")
             if job["status"] in TERMINAL:
                 raise JobError(f"job {job_id} already {job['status']}")
-            proc = self._procs.get(job_id)
+            proc = self._procs.pop(job_id, None)
             if proc is not None:
                 try:
                     os.killpg(proc.pid, signal.SIGTERM)
@@ -153,7 +165,16 @@ class JobManager:
                 except subprocess.TimeoutExpired:
                     os.killpg(proc.pid, signal.SIGKILL)
                     proc.wait()
-                self._procs.pop(job_id, None)
+            elif job["status"] == "running" and _alive(job.get("pid")):  # adopted from an earlier studio
+                try:
+                    os.killpg(job["pid"], signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+                deadline = time.time() + 10
+                while _alive(job["pid"]) and time.time() < deadline:
+                    time.sleep(0.1)
+                if _alive(job["pid"]):
+                    os.killpg(job["pid"], signal.SIGKILL)
             job.update(status="cancelled", finished=time.time(), log_tail=tail(self.dir / job_id / "train.log"))
             self._write(job)
         self._schedule()
@@ -231,10 +252,13 @@ class JobManager:
                         job.update(status="failed", finished=time.time(), returncode=rc,
                                    error=f"the trainer exited with code {rc}", log_tail=tail(self.dir / job_id / "train.log"))
                     self._write(job)
-                for job in self._all():  # adopted jobs of an earlier studio that are still alive
+                for job in self._all():  # jobs adopted from an earlier studio, once their process ends
                     if job["status"] == "running" and job["id"] not in self._procs and not _alive(job.get("pid")):
-                        job.update(status="failed", finished=time.time(), error="the training process disappeared",
-                                   log_tail=tail(self.dir / job["id"] / "train.log"))
+                        if self._finished(job):
+                            job.update(status="done", finished=time.time())
+                        else:
+                            job.update(status="failed", finished=time.time(), error="the training process disappeared",
+                                       log_tail=tail(self.dir / job["id"] / "train.log"))
                         self._write(job)
             self._schedule()
             self._stop.wait(self.poll_s)

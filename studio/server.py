@@ -8,7 +8,7 @@ server streams the 3D scene on the next free port; the page embeds it. Binds to
 """
 
 import argparse
-import io
+import shutil
 import socket
 import sys
 import threading
@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Optional
 
 from fastapi import FastAPI, File, HTTPException, Request, UploadFile
-from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.responses import FileResponse, JSONResponse
 from pydantic import BaseModel
 
 from cantabile_core import audio, checkpoints, performance as perf_io, songs
@@ -43,6 +43,7 @@ class Studio:
         self.viser.gui.configure_theme(show_logo=False, show_share_button=False)
         self.viser.gui.main_panel.minimize()  # the page has its own controls; keep the scene clear
         self.lock = threading.RLock()
+        self.render_lock = threading.Lock()
         self.session: Optional[LiveSession] = None
         self.renders = {}
         song_obj = self.library.load_song(song)
@@ -56,7 +57,6 @@ class Studio:
                 self.session.close()
             self.viser.scene.reset()
             self.session = LiveSession(song, policy, self.viser, intensity, speed)
-            self.renders = {}
 
     def switch(self, song_name: Optional[str] = None, policy_id: Optional[str] = None) -> None:
         """Validates first, so a bad request leaves the running performance untouched."""
@@ -72,27 +72,38 @@ class Studio:
             checkpoints.check_compatible(checkpoints.load_checkpoint(policy.path).config, CantabileEnv(song, TaskConfig()))
         self._start(song, policy, self.session.intensity)
 
-    def render(self) -> dict:
-        """Renders the current performance and its reference (cached per step count)."""
-        files = self.session.performance_files()
-        key = (self.session.generation, files["steps"], self.session.song.name, self.session.policy_entry.id)
-        if self.renders.get("key") != key:
-            perf_audio = audio.render(files["performance_midi"])
-            ref_audio = audio.render(files["reference_midi"])
-            self.renders = {
-                "key": key,
-                "performance.mid": perf_io.midi_bytes(files["performance_midi"]),
-                "reference.mid": perf_io.midi_bytes(files["reference_midi"]),
-                "performance.wav": audio.wav_bytes(perf_audio),
-                "reference.wav": audio.wav_bytes(ref_audio),
-                "steps": files["steps"],
-            }
-        return self.renders
+    def render(self, reuse: bool = True) -> dict:
+        """Renders the current performance and its reference to files under the data dir.
+
+        With `reuse`, the last render is served while the performance has not moved on.
+        Renders are numbered and written whole before they are published, so a page that
+        is playing one keeps it (and can seek in it) while a newer one is made.
+        """
+        with self.render_lock:
+            s = self.session
+            key = (s.generation, len(s.key_states), s.song.name, s.policy_entry.id)
+            if reuse and self.renders.get("key") == key:
+                return self.renders
+            files = s.performance_files()
+            number = self.renders.get("number", 0) + 1
+            directory = self.library.data_dir / "renders" / str(number)
+            perf_io.write_midi(files["performance_midi"], directory / "performance.mid")
+            perf_io.write_midi(files["reference_midi"], directory / "reference.mid")
+            audio.write_wav(audio.render(files["performance_midi"]), directory / "performance.wav")
+            audio.write_wav(audio.render(files["reference_midi"]), directory / "reference.wav")
+            old = self.library.data_dir / "renders" / str(number - 2)
+            if old.is_dir():
+                shutil.rmtree(old, ignore_errors=True)
+            played = sorted(set(s.env.task.performance.intensity)) or [s.intensity]
+            self.renders = {"key": key, "number": number, "dir": directory, "steps": files["steps"],
+                            "intensity": f"c{played[0]:.2f}" + (f"-{played[-1]:.2f}" if len(played) > 1 else "")}
+            return self.renders
 
     def export_name(self, suffix: str) -> str:
-        s = self.session
-        safe = lambda text: "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in text)
-        return f"{safe(s.song.name)}_{safe(s.policy_entry.id)}_c{s.intensity:.2f}.{suffix}"
+        """song_policy_cINTENSITY (the c actually played; a range if it changed)."""
+        s, r = self.session, self.renders
+        safe = lambda text: "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in text)
+        return f"{safe(s.song.name)}_{safe(s.policy_entry.id)}_{r['intensity']}.{suffix}"
 
     def close(self) -> None:
         if self.session is not None:
@@ -201,14 +212,19 @@ def create_app(studio: Studio) -> FastAPI:
 
     @app.post("/api/render")
     def render():
-        r = studio.render()
-        return {"steps": r["steps"]}
+        r = studio.render(reuse=False)
+        return {"steps": r["steps"], "render": r["number"]}
 
     @app.get("/api/audio/{which}")
-    def audio_file(which: str):
+    def audio_file(which: str, render: Optional[int] = None):
+        """A render's audio (the latest, or ?render=N while it is kept); seekable (Range)."""
         if which not in ("performance.wav", "reference.wav"):
             bad(f"no audio {which!r}; valid: performance.wav, reference.wav", 404)
-        return Response(studio.render()[which], media_type="audio/wav")
+        r = studio.renders if studio.renders else studio.render()
+        directory = r["dir"] if render is None else studio.library.data_dir / "renders" / str(int(render))
+        if not (directory / which).is_file():
+            bad(f"render {render} is no longer kept; render again", 404)
+        return FileResponse(directory / which, media_type="audio/wav")
 
     @app.get("/api/export/{kind}")
     def export(kind: str):
@@ -216,8 +232,8 @@ def create_app(studio: Studio) -> FastAPI:
         if kind not in files:
             bad(f"no export {kind!r}; valid: midi, wav", 404)
         key, media, suffix = files[kind]
-        name = studio.export_name(suffix)
-        return Response(studio.render()[key], media_type=media, headers={"Content-Disposition": f'attachment; filename="{name}"'})
+        r = studio.render()  # the performance as it stands (reused if it has not moved on)
+        return FileResponse(r["dir"] / key, media_type=media, filename=studio.export_name(suffix))
 
     @app.post("/api/upload")
     async def upload(file: UploadFile = File(...)):
@@ -296,9 +312,20 @@ def main(argv=None) -> int:
                     "cli" if args.checkpoint else None)
     if studio.session.policy_entry.id == "none":
         print(f"note: no trained policy for {args.song} yet: the hands rest; start a training job from the page")
+    # Bind before announcing the URL, so whoever waits for it can connect at once.
+    sock = socket.socket(socket.AF_INET6 if ":" in args.host else socket.AF_INET)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((args.host, args.port))
+    except OSError as error:
+        studio.close()
+        print(f"cantabile-studio: error: cannot listen on {args.host}:{args.port}: {error}", file=sys.stderr)
+        return 2
+    sock.listen(128)
+    server = uvicorn.Server(uvicorn.Config(create_app(studio), log_level="warning"))
     print(f"Cantabile Studio: open http://{args.host}:{args.port}/", flush=True)
     try:
-        uvicorn.run(create_app(studio), host=args.host, port=args.port, log_level="warning")
+        server.run(sockets=[sock])
     finally:
         studio.close()
     return 0

@@ -117,6 +117,14 @@ def test_exports_are_named_and_valid(client):
     assert r.status_code == 200 and r.content[:4] == b"RIFF"
 
 
+def test_rendered_audio_is_seekable(client):
+    number = client.post("/api/render").json()["render"]
+    whole = client.get(f"/api/audio/performance.wav?render={number}")
+    part = client.get(f"/api/audio/performance.wav?render={number}", headers={"Range": "bytes=100-199"})
+    assert part.status_code == 206 and part.content == whole.content[100:200]
+    assert client.get("/api/audio/performance.wav?render=999").status_code == 404
+
+
 def test_job_input_is_validated(client):
     assert client.post("/api/jobs", json={"method": "ppo", "steps": 10}).status_code == 422
     assert client.post("/api/jobs", json={"method": "e2e", "steps": 0}).status_code == 422

@@ -85,9 +85,6 @@ class StudioProcess:
         with urllib.request.urlopen(request, timeout=timeout) as response:
             return json.loads(response.read())
 
-    def log(self) -> str:
-        return "".join(self.output[-60:])
-
 
 @pytest.fixture(scope="module")
 def studio(tmp_path_factory):
@@ -127,21 +124,24 @@ def studio(tmp_path_factory):
     try:
         yield server
     finally:
-        job_pids = []
-        try:  # trainers run in their own sessions and outlive the studio: cancel them first
+        # Trainers run in their own sessions and outlive the studio: cancel them first, and
+        # kill any that a failed cancel left behind (checking the pid is still our trainer).
+        leftover = []
+        try:
             for job in server.api("/api/jobs", timeout=10)["jobs"]:
-                if job.get("pid"):
-                    job_pids.append(job["pid"])
                 if job["status"] in ("queued", "running"):
+                    leftover.append(job.get("pid"))
                     server.api(f"/api/jobs/{job['id']}/cancel", {}, timeout=30)
-        except Exception:  # noqa: BLE001 - best effort; the pids are killed below
+        except Exception:  # noqa: BLE001 - best effort; see below
             pass
         _stop(proc)
-        for pid in job_pids:
+        for pid in filter(None, leftover):
             try:
+                cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
+            except OSError:
+                continue
+            if b"cantabile_core.cli train" in cmdline and str(data_dir).encode() in cmdline:
                 os.killpg(pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -229,25 +229,50 @@ def restart(page, studio) -> int:
 
 
 def image_stats(image):
-    pixels = np.asarray(image.convert("RGB"))
+    """(pixel std, distinct colours, solid dark pixels) of an image.
+
+    Solid dark pixels: darker than 90 after a 3x3 erosion, below the top tenth (the far
+    edge of the ground plane). The grid lines are thin and never that dark; the piano's
+    keys and the hands are: so an empty or grid-only scene has none.
+    """
+    from PIL import ImageFilter
+
+    rgb = image.convert("RGB")
+    pixels = np.asarray(rgb)
     colours = len(np.unique(pixels.reshape(-1, 3), axis=0))
-    dark = float((pixels.mean(axis=2) < 90).mean())  # the piano and the hands, not the grid
-    return float(pixels.std()), colours, dark
+    eroded = np.asarray(rgb.convert("L").filter(ImageFilter.MaxFilter(3)))
+    solid_dark = int((eroded[rgb.height // 10:] < 90).sum())
+    return float(pixels.std()), colours, solid_dark
 
 
-def scene_canvas(page):
-    """The viser iframe's 3D canvas (the largest canvas in it)."""
+def _rgb(png: bytes):
+    from PIL import Image
+
+    return Image.open(io.BytesIO(png)).convert("RGB")
+
+
+def viewer_frame(page):
     frame = page.locator("#viewer").element_handle().content_frame()
     assert frame is not None, "the viewer iframe has no frame"
     frame.locator("canvas").first.wait_for(state="attached", timeout=60_000)
-    index = frame.evaluate("""() => {
-        const cs = [...document.querySelectorAll("canvas")];
-        let best = -1, area = 0;
-        cs.forEach((c, i) => { const a = c.width * c.height; if (a > area) { area = a; best = i; } });
-        return best;
+    return frame
+
+
+def scene_pixels(frame):
+    """What the viser 3D canvas (the largest canvas in the iframe) last drew, overlays excluded.
+
+    viser creates its WebGL context with preserveDrawingBuffer, so toDataURL returns the frame.
+    """
+    import base64
+
+    url = frame.evaluate("""() => {
+        const cs = [...document.querySelectorAll("canvas")].filter((c) => c.width * c.height > 0);
+        if (!cs.length) return null;
+        const c = cs.reduce((a, b) => (a.width * a.height >= b.width * b.height ? a : b));
+        return c.toDataURL("image/png");
     }""")
-    assert index >= 0, "no canvas with a drawing buffer in the viewer"
-    return frame.locator("canvas").nth(index)
+    assert url and url.startswith("data:image/png;base64,"), "no drawable canvas in the viewer"
+    return _rgb(base64.b64decode(url.split(",", 1)[1]))
 
 
 # --- Tests ---------------------------------------------------------------------------
@@ -259,67 +284,43 @@ def test_page_loads_and_scene_draws(page, studio, artifacts_dir):
     state = studio.api("/api/state")
     assert page.get_attribute("#viewer", "src") == f"http://127.0.0.1:{state['viser_port']}/"
     assert page.input_value("#song") == SONG
-    set_speed(page, studio, 1.0)
-    restart(page, studio)
 
     t0 = time.monotonic()
-    canvas = wait_until(lambda: scene_canvas(page), 60, interval=1, what="the viser canvas")
+    frame = wait_until(lambda: viewer_frame(page), 60, interval=1, what="the viser canvas")
     print(f"viser canvas after {time.monotonic() - t0:.1f} s")
 
-    # viser warns about software WebGL in a toast over the canvas; close it as a user would,
-    # so that only the 3D drawing is measured. (Grid lines alone are never darker than ~130.)
-    frame = page.locator("#viewer").element_handle().content_frame()
-    try:
-        frame.locator(".mantine-Notification-closeButton").first.click(timeout=10_000)
-        frame.locator(".mantine-Notification-root").first.wait_for(state="detached", timeout=10_000)
-    except sync_api.TimeoutError:
-        pass  # no warning (a real GPU) or it went by itself
-    viewer = page.locator("#viewer")
-
-    def shot():
-        """A screenshot of the viewer element and, cut from it, of the 3D canvas."""
-        png = viewer.screenshot()
-        vb, cb = viewer.bounding_box(), canvas.bounding_box()
-        image = _rgb(png)
-        left, top = max(round(cb["x"] - vb["x"]), 0), max(round(cb["y"] - vb["y"]), 0)
-        crop = image.crop((left, top, min(left + round(cb["width"]), image.width),
-                           min(top + round(cb["height"]), image.height)))
-        assert crop.width > 100 and crop.height > 100, f"the 3D canvas is tiny: {cb}"
-        return png, crop
-
     def drawn():
-        png, crop = shot()
-        std, colours, dark = image_stats(crop)
-        return (std > 15 and colours > 200 and dark > 0.005) and (png, crop, std, colours, dark)
+        image = scene_pixels(frame)
+        std, colours, solid = image_stats(image)
+        return (std > 15 and colours > 200 and solid > 500) and (image, std, colours, solid)
 
-    png, crop, std, colours, dark = wait_until(drawn, 60, interval=1, what="the 3D scene to draw (non-blank canvas)")
-    print(f"scene drawn after {time.monotonic() - t0:.1f} s")
-    (artifacts_dir / "studio_viewer.png").write_bytes(png)
-    crop.save(artifacts_dir / "studio_scene.png")
-    v_std, v_colours, _ = image_stats(_rgb(png))
-    print(f"scene canvas: std {std:.1f}, {colours} colours, {dark:.1%} dark; viewer: std {v_std:.1f}, {v_colours} colours")
-    assert v_std > 15 and v_colours > 200, "the viewer element looks blank"
+    image, std, colours, solid = wait_until(drawn, 60, interval=1, what="the 3D scene to draw the piano and hands")
+    print(f"scene drawn after {time.monotonic() - t0:.1f} s: std {std:.1f}, {colours} colours, {solid} solid dark px")
+    image.save(artifacts_dir / "studio_scene.png")
+
+    # The viewer element as the user sees it (viser's own overlays included).
+    viewer_png = page.locator("#viewer").screenshot(path=str(artifacts_dir / "studio_viewer.png"))
+    v_std, v_colours, v_solid = image_stats(_rgb(viewer_png))
+    print(f"viewer screenshot: std {v_std:.1f}, {v_colours} colours, {v_solid} solid dark px")
+    assert v_std > 15 and v_colours > 200 and v_solid > 500, "the viewer element looks blank"
 
     # The scene is live: the hands move while the policy plays.
+    set_speed(page, studio, 1.0)
+    restart(page, studio)
+    wait_until(lambda: studio.api("/api/state")["step"] >= 20, 30, what="the performance to play")
+    first, step0 = scene_pixels(frame), studio.api("/api/state")["step"]
     time.sleep(2)
-    _, later = shot()
-    if later.size != crop.size:
-        later = later.resize(crop.size)
-    changed = float((np.asarray(later) != np.asarray(crop)).any(axis=2).mean())
-    print(f"scene pixels changed over a few seconds of play: {changed:.2%}")
+    later, step1 = scene_pixels(frame), studio.api("/api/state")["step"]
+    changed = float((np.asarray(later) != np.asarray(first)).any(axis=2).mean()) if later.size == first.size else 1.0
+    print(f"scene pixels changed between steps {step0} and {step1}: {changed:.2%}")
     page.screenshot(path=str(artifacts_dir / "studio.png"), full_page=True)
+    assert step1 > step0
     assert changed > 0.001, "the 3D scene did not change while the performance played"
     assert progress_step(page) > 0
     assert not page.errors, f"JavaScript errors on the page: {page.errors}"
 
 
-def _rgb(png: bytes):
-    from PIL import Image
-
-    return Image.open(io.BytesIO(png)).convert("RGB")
-
-
-def test_intensity_slider_changes_commanded_targets(page, studio, artifacts_dir):
+def test_intensity_slider_changes_commanded_targets(page, studio):
     set_speed(page, studio, 1.0)
     set_intensity(page, studio, 1.0)
     restart(page, studio)
@@ -372,7 +373,6 @@ def test_intensity_slider_changes_commanded_targets(page, studio, artifacts_dir)
     pitch, step, target, written = map(int, match.groups())
     assert step > held["step"] and target == commanded(written, c), tip
     page.mouse.move(0, 0)
-    page.screenshot(path=str(artifacts_dir / "studio_intensity.png"), full_page=True)
     assert page.inner_text("#intensity-value") == "0.60"
     assert float(page.input_value("#intensity")) == pytest.approx(c)
 
