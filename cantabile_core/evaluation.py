@@ -61,8 +61,8 @@ def _evaluate_one(song, checkpoint: Path, intensity: float, taus: Optional[Seque
     except checkpoints.CheckpointError as error:
         raise EvalError(str(error)) from None
     result = rollout.rollout(env, policy, seed=0)
-    row = {"checkpoint": str(checkpoint), "method": method_label(ckpt.config), "steps": ckpt.config["steps"],
-           "seed": ckpt.config["seed"], **result.metrics()}
+    row = {"checkpoint": str(checkpoint), "method": method_label(ckpt.config), "train_steps": ckpt.config["steps"],
+           "seed": ckpt.config["seed"], **result.metrics()}  # metrics' "steps" is the episode length
     if taus:
         ref = metrics.onsets_of(metrics.notes_of(result.reference_midi()))
         perf = metrics.onsets_of(metrics.notes_of(result.performance_midi()))
@@ -89,11 +89,11 @@ def _fmt(value, digits=3) -> str:
 
 
 def format_table(rows: List[Dict], taus=None) -> str:
-    head = f"{'method':<16}{'steps':>8}{'NoteF1':>9}{'OnsetF1':>9}{'VelMAE':>9}{'VelF1':>9}{'Mel-L2':>9}{'LoudCorr':>10}"
+    head = f"{'method':<16}{'trained':>10}{'NoteF1':>9}{'OnsetF1':>9}{'VelMAE':>9}{'VelF1':>9}{'Mel-L2':>9}{'LoudCorr':>10}"
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(
-            f"{r['method']:<16}{r['steps']:>8}{_fmt(r['note_f1']):>9}{_fmt(r['onset_f1']):>9}{_fmt(r['velocity_mae'], 2):>9}"
+            f"{r['method']:<16}{r['train_steps']:>10}{_fmt(r['note_f1']):>9}{_fmt(r['onset_f1']):>9}{_fmt(r['velocity_mae'], 2):>9}"
             f"{_fmt(r['velocity_f1']):>9}{_fmt(r['mel_l2'], 1):>9}{_fmt(r['loudness_corr']):>10}"
         )
     if any(r["relative"] for r in rows):

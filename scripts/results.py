@@ -72,7 +72,7 @@ def render(data) -> str:
                   "| method | steps trained / budget | seed | Note F1 | Onset F1 | Vel MAE | Vel F1 (tau 8) | Mel-L2 | Loudness corr |",
                   "|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
-            lines.append(f"| {r['method']} | {r['steps']:,} / {r['budget_steps']:,} | {r['seed']} | {_f(r['note_f1'])} | {_f(r['onset_f1'])} | "
+            lines.append(f"| {r['method']} | {r['train_steps']:,} / {r['budget_steps']:,} | {r['seed']} | {_f(r['note_f1'])} | {_f(r['onset_f1'])} | "
                          f"{_f(r['velocity_mae'], 2)} | {_f(r['velocity_f1'])} | {_f(r['mel_l2'], 1)} | {_f(r['loudness_corr'])} |")
         if any(r["relative"] for r in rows):
             lines += ["", "Relative change against the RoboPianist-reward row:", "",

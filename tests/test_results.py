@@ -43,7 +43,7 @@ def test_eval_reproduces_results_exactly(song_name):
     for expected in block["rows"]:
         row = evaluation.evaluate_one(song, ROOT / expected["checkpoint"], taus=C.TAU_TABLE)
         for key in ("note_f1", "onset_f1", "velocity_mae", "velocity_f1", "mel_l2", "loudness_corr",
-                    "executed_onsets", "matched_onsets", "steps"):
+                    "executed_onsets", "matched_onsets", "steps", "train_steps"):
             assert same(row[key], expected[key]), (expected["checkpoint"], key, row[key], expected[key])
         for tau in C.TAU_TABLE:
             assert same(row[f"velocity_f1@{tau:g}"], expected[f"velocity_f1@{tau:g}"])
