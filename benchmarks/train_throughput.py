@@ -70,13 +70,17 @@ def main() -> None:
             original = trainer._learn
 
             def timed_learn():
+                # From the first learning step to the last one: start-up, the final save and
+                # the worker's shutdown are not part of the steady-state rate.
                 if trainer.steps == args.warmup and "start" not in marks:
                     marks["start"] = time.perf_counter()
                 original()
+                if trainer.steps == args.warmup + args.steps:
+                    marks["end"] = time.perf_counter()
 
             trainer._learn = timed_learn
             trainer.run()
-            elapsed = time.perf_counter() - marks["start"]
+            elapsed = marks["end"] - marks["start"]
         results[name] = {"update_ms": ms, "sps": args.steps / elapsed}
         print(f"{name:>6}: {results[name]['sps']:6.1f} env steps/s while learning (utd 1), {ms:5.1f} ms/update", flush=True)
     print(f"ratio fast/naive: {results['fast']['sps'] / results['naive']['sps']:.2f}x steps/s, "

@@ -21,6 +21,18 @@ COLORS = {
 }
 
 
+# From behind and above the player (the hands reach in from +x), the keyboard across the view.
+CAMERA_POSITION = (0.85, 0.0, 0.6)
+CAMERA_LOOK_AT = (0.0, 0.0, 0.02)
+
+
+def place_camera(client) -> None:
+    """Per-client camera on connect (viser clients keep their own view afterwards)."""
+    client.camera.up_direction = (0.0, 0.0, 1.0)
+    client.camera.position = CAMERA_POSITION
+    client.camera.look_at = CAMERA_LOOK_AT
+
+
 def classify(realised: Optional[int], target: Optional[int], tau: float = C.VELOCITY_F1_TOLERANCE) -> str:
     """matched | soft | loud | wrong for one onset."""
     if target is None or realised is None:
@@ -47,10 +59,6 @@ class PianoScene:
             dims = (2 * size[0] * 1.01, 2 * size[1] * 1.05, 2 * size[2] * 1.05)
             self._boxes.append(server.scene.add_box(f"/key_lights/{k}", color=COLORS["matched"], dimensions=dims, visible=False, cast_shadow=False))
         self._lit: Dict[int, str] = {}
-        # From behind and above the player (the hands reach in from +x), the keyboard across the view.
-        server.initial_camera.up = (0.0, 0.0, 1.0)
-        server.initial_camera.position = (0.95, 0.0, 0.75)
-        server.initial_camera.look_at = (0.05, 0.0, 0.05)
 
     def light(self, key: int, kind: str) -> None:
         self._lit[key] = kind
