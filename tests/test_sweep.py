@@ -74,7 +74,7 @@ def test_local_sweep_runs_the_plan_and_reports(local_sweep):
     assert all(set(e) >= {"tau_4", "tau_8", "tau_12", "tau_15"} for e in tables["tau"])
     assert (out / "velocity_f1_per_song.png").read_bytes()[:4] == b"\x89PNG"
     text = subprocess.run([sys.executable, "-m", "cantabile_core.cli", "report", str(out)], capture_output=True, text=True, timeout=600).stdout
-    csv = text.split("Per-song rows (CSV):\n", 1)[1].splitlines()
+    csv = text.split("Per-song rows (CSV):\n", 1)[1].split("\n\n", 1)[0].splitlines()
     assert csv[0].startswith("song,method,note_f1") and len(csv) == 9
 
 
