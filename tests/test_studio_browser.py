@@ -472,9 +472,12 @@ def test_audio_renders_and_plays(page, studio):
 def test_exports_are_valid_files(page, studio, artifacts_dir):
     import pretty_midi
 
+    # The export is named after the c actually played: play a stretch at c = 0.75 from the start.
+    set_intensity(page, studio, 0.75)
+    restart(page, studio)
+    wait_until(lambda: studio.api("/api/state")["step"] >= 20, 60, what="20 steps at c=0.75")
     page.click("#pause")
     wait_until(lambda: not studio.api("/api/state")["playing"], 30, what="pause")
-    set_intensity(page, studio, 0.75)
     onsets = studio.api("/api/roll")["onsets"]
     try:
         with page.expect_download(timeout=90_000) as info:
