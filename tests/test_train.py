@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from cantabile_core import checkpoints, residual, sac, train
+from cantabile_core import songs as songs_lib
 from cantabile_core.env import CantabileEnv, TaskConfig, make_env
 
 TINY = sac.SACConfig(hidden_dim=32, batch_size=32, warmup_steps=60)
@@ -60,10 +61,8 @@ def test_checkpoint_round_trip_and_deterministic_eval(base_run):
 
 
 def test_mismatched_observation_shape_is_rejected(base_run, tmp_path):
-    from conftest import tiny_song
-
-    unfingered = tiny_song([(60, 0.0, 0.5, 60, 0), (62, 0.5, 1.0, 60, 0)], fingering=False)
-    env = CantabileEnv(unfingered, TaskConfig())
+    # Without any fingering term the fingering observation disappears: 10 values fewer.
+    env = CantabileEnv(songs_lib.load("twinkle"), TaskConfig(disable_fingering_reward=True))
     with pytest.raises(checkpoints.CheckpointError) as info:
         checkpoints.load_policy(base_run, env)
     message = str(info.value)
