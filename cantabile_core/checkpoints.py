@@ -126,14 +126,19 @@ def build_actor(config: dict, tensors: Dict[str, torch.Tensor], prefix: str, ext
 
 def load_policy(directory: Path, env) -> Callable[[np.ndarray], np.ndarray]:
     """A deterministic policy (mean action) for `env` from a checkpoint directory."""
-    from cantabile_core import residual
-
     ckpt = load_checkpoint(directory)
     check_compatible(ckpt.config, env)
-    if ckpt.config.get("residual"):
-        res = ckpt.config["residual"]
-        base = build_actor(ckpt.config, ckpt.tensors, "base")
-        actor = build_actor(ckpt.config, ckpt.tensors, "actor", extra_dim=env.action_dim)
+    return policy_from(ckpt.config, ckpt.tensors, env)
+
+
+def policy_from(config: dict, tensors: Dict[str, torch.Tensor], env) -> Callable[[np.ndarray], np.ndarray]:
+    """The deterministic policy that a checkpoint config and its tensors describe."""
+    from cantabile_core import residual
+
+    if config.get("residual"):
+        res = config["residual"]
+        base = build_actor(config, tensors, "base")
+        actor = build_actor(config, tensors, "actor", extra_dim=env.action_dim)
         mask = np.asarray(res["mask"], dtype=np.float32)
 
         @torch.no_grad()
@@ -144,7 +149,7 @@ def load_policy(directory: Path, env) -> Callable[[np.ndarray], np.ndarray]:
             return residual.compose(a_base[0].numpy(), a_res[0].numpy(), mask, env.action_low, env.action_high, res["alpha"])
 
         return policy
-    actor = build_actor(ckpt.config, ckpt.tensors, "actor")
+    actor = build_actor(config, tensors, "actor")
 
     @torch.no_grad()
     def policy(observation: np.ndarray) -> np.ndarray:

@@ -530,31 +530,14 @@ class Trainer:
         return {f"eval/{k}": m[k] for k in ("note_f1", "onset_f1", "velocity_f1", "velocity_mae", "episode_return")}
 
     def deterministic_policy(self, env: CantabileEnv):
-        tensors = self.policy_tensors()
-        config = self.checkpoint_config(self.steps)
-        if config["residual"]:
-            base = checkpoints.build_actor(config, tensors, "base")
-            actor = checkpoints.build_actor(config, tensors, "actor", extra_dim=env.action_dim)
-            mask = np.asarray(config["residual"]["mask"], np.float32)
-
-            @torch.no_grad()
-            def policy(obs):
-                o = torch.as_tensor(obs).unsqueeze(0)
-                a_base = base.mean_action(o)
-                return residual.compose(a_base[0].numpy(), actor.mean_action(o, a_base)[0].numpy(), mask, env.action_low, env.action_high, self.config.residual_alpha)
-
-            return policy
-        actor = checkpoints.build_actor(config, tensors, "actor")
-        return lambda obs: actor.mean_action(torch.as_tensor(obs).unsqueeze(0))[0].detach().numpy()
+        return checkpoints.policy_from(self.checkpoint_config(self.steps), self.policy_tensors(), env)
 
     def _maybe_milestones(self, previous_steps: int) -> None:
         cfg = self.config
         if self.base_at is not None and previous_steps < self.base_at <= self.steps:
             checkpoints.save_checkpoint(self.out / "base", self.checkpoint_config(self.steps), self.policy_tensors())
-            import shutil as _sh
-
             if (self.out / checkpoints.METRICS).exists():
-                _sh.copyfile(self.out / checkpoints.METRICS, self.out / "base" / checkpoints.METRICS)
+                shutil.copyfile(self.out / checkpoints.METRICS, self.out / "base" / checkpoints.METRICS)
         if previous_steps // cfg.eval_every < self.steps // cfg.eval_every and self._learning_started():
             row = {"step": self.steps, "wall_time": round(self.wall_time(), 2), **self.evaluate()}
             _append_log(self.out, row)
