@@ -1,10 +1,13 @@
 """Training throughput: environment steps per second including updates, and update time.
 
 Runs, in one process and one after the other on the same song:
-  naive  the plain learner (fp32, two critic MLPs, one Adam) in a sequential loop
-  fast   the fast learner (ensemble critic, fused Adam per network, bf16, ...) with the
-         simulation in a worker process, concurrent with the learner
-and prints each one's steps/s while learning and ms per update, and fast/naive ratios.
+  naive     the plain learner (fp32, two critic MLPs, one Adam) in a sequential loop
+  fast      the fast learner (ensemble critic, fused Adam per network, bf16, ...) with the
+            simulation in a worker process, concurrent with the learner
+  compiled  the fast learner with its losses under torch.compile (what long runs use)
+and prints each one's steps/s while learning and ms per update, and the ratios against
+naive. Update times are measured in interleaved rounds, so a noisy neighbour hits all
+variants alike.
 The machine is noisy: compare the ratio, not the absolute numbers, across runs.
 
     python benchmarks/train_throughput.py [--song nocturne] [--steps 1500] [--warmup 300]
@@ -21,7 +24,7 @@ import torch
 from cantabile_core import sac, train
 
 
-def update_ms(options: sac.LearnerOptions, obs_dim: int, act_dim: int, sparse, batch: int, n: int = 30) -> float:
+def make_update(options: sac.LearnerOptions, obs_dim: int, act_dim: int, sparse, batch: int):
     torch.set_num_threads(1)
     learner = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), options=options, sparse_columns=sparse)
     rng = np.random.default_rng(0)
@@ -32,12 +35,22 @@ def update_ms(options: sac.LearnerOptions, obs_dim: int, act_dim: int, sparse, b
     t = torch.as_tensor
     b = sac.Batch(t(obs), t(rng.uniform(-1, 1, (batch, act_dim)).astype(np.float32)), t(rng.normal(size=batch).astype(np.float32)),
                   torch.full((batch,), 0.8), t(obs))
-    for _ in range(5):
+    for _ in range(5):  # includes compiling, for the compiled variant
         learner.update(b)
-    start = time.perf_counter()
-    for _ in range(n):
-        learner.update(b)
-    return (time.perf_counter() - start) / n * 1000
+    return lambda: learner.update(b)
+
+
+def update_ms(variants: dict, obs_dim: int, act_dim: int, sparse, batch: int = 256, rounds: int = 4, n: int = 15) -> dict:
+    """Median ms per update of each variant over interleaved rounds."""
+    updates = {name: make_update(options, obs_dim, act_dim, sparse, batch) for name, (options, _) in variants.items()}
+    times = {name: [] for name in variants}
+    for _ in range(rounds):
+        for name, update in updates.items():
+            start = time.perf_counter()
+            for _ in range(n):
+                update()
+            times[name].append((time.perf_counter() - start) / n * 1000)
+    return {name: float(np.median(t)) for name, t in times.items()}
 
 
 def main() -> None:
@@ -51,17 +64,21 @@ def main() -> None:
 
     env = make_env(args.song)
     sparse = train.Trainer._sparse_columns(env.observation_layout)
+    variants = {
+        "naive": (sac.LearnerOptions.plain(), False),
+        "fast": (sac.LearnerOptions(), True),
+        "compiled": (sac.LearnerOptions(compile=True), True),
+    }
+    update_times = update_ms(variants, env.observation_dim, env.action_dim, sparse)
     results = {}
-    for name, options, concurrent in (
-        ("naive", sac.LearnerOptions.plain(), False),
-        ("fast", sac.LearnerOptions(), True),
-    ):
-        ms = update_ms(options, env.observation_dim, env.action_dim, sparse, 256)
+    for name, (options, concurrent) in variants.items():
+        ms = update_times[name]
         start = time.perf_counter()
         with tempfile.TemporaryDirectory() as out:
             config = train.TrainConfig(
                 song=args.song, method="e2e", out=out, steps=args.warmup + args.steps, eval_every=10**9,
                 checkpoint_every=10**9, concurrent=concurrent, learner=options,
+                compile="on" if options.compile else "off",
                 sac=sac.SACConfig(warmup_steps=args.warmup), progress=False,
             )
             trainer = train.Trainer(config)
@@ -82,9 +99,11 @@ def main() -> None:
             trainer.run()
             elapsed = marks["end"] - marks["start"]
         results[name] = {"update_ms": ms, "sps": args.steps / elapsed}
-        print(f"{name:>6}: {results[name]['sps']:6.1f} env steps/s while learning (utd 1), {ms:5.1f} ms/update", flush=True)
-    print(f"ratio fast/naive: {results['fast']['sps'] / results['naive']['sps']:.2f}x steps/s, "
-          f"{results['naive']['update_ms'] / results['fast']['update_ms']:.2f}x faster updates")
+        print(f"{name:>8}: {results[name]['sps']:6.1f} env steps/s while learning (utd 1), {ms:5.1f} ms/update", flush=True)
+    naive = results["naive"]
+    for name in ("fast", "compiled"):
+        print(f"ratio {name}/naive: {results[name]['sps'] / naive['sps']:.2f}x steps/s, "
+              f"{naive['update_ms'] / results[name]['update_ms']:.2f}x faster updates")
     print(json.dumps(results))
 
 

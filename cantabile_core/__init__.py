@@ -9,6 +9,8 @@ import warnings
 warnings.filterwarnings("ignore", message=".*DISPLAY environment variable.*")
 warnings.filterwarnings("ignore", message=".*Couldn't find ffmpeg.*")
 warnings.filterwarnings("ignore", message=".*audioop.*", category=DeprecationWarning)
+# torch.compile's import chain touches torch.jit.script_method, which warns on every import.
+warnings.filterwarnings("ignore", message=".*torch.jit.script_method.*", category=DeprecationWarning)
 
 # pyfluidsynth prints where it found its library to stdout whenever the CI
 # variable is set; that line would corrupt every `--json` output. Import it

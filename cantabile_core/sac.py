@@ -85,6 +85,11 @@ class LearnerOptions:
     """bf16 autocast for matmuls (AMX on recent Xeons); losses stay fp32"""
     sparse_first_layer: bool = True
     """first layer on the sparse look-ahead inputs as a sum of weight columns"""
+    compile: bool = False
+    """torch.compile the two loss computations (fuses the bf16 casts, GELUs and norms).
+    It costs about half a minute of compiling per process, so it pays only on long runs;
+    the first layer then keeps its sparse/dense parameter layout but multiplies densely,
+    because the compiler needs fixed shapes."""
 
     @classmethod
     def plain(cls) -> "LearnerOptions":
@@ -170,6 +175,14 @@ class InputLayer(nn.Module):
 
     def forward(self, obs, extra: Optional[torch.Tensor] = None) -> torch.Tensor:
         """obs: a tensor (B, obs_dim) or a SparseBatch; extra: (B, n_x). Returns (members, B, out)."""
+        if self.split is not None and not isinstance(obs, SparseBatch):
+            # The split layout multiplied densely (fixed shapes, for the compiler): columns
+            # reordered as [sparse, dense, extra] against the weight blocks in that order.
+            parts = [obs.index_select(1, self.split.sparse_idx), obs.index_select(1, self.split.dense_idx)]
+            x = torch.cat(parts if extra is None else parts + [extra], dim=1)
+            n_sparse = self.sparse_weight.shape[0]
+            sparse_w = self.sparse_weight.view(n_sparse, self.members, self.out_dim).permute(1, 0, 2)
+            return torch.matmul(x.unsqueeze(0), torch.cat([sparse_w, self.dense_weight], dim=1)) + self.bias
         if self.split is not None:
             inputs = obs.dense if extra is None else torch.cat([obs.dense, extra], dim=1)
             y = torch.matmul(inputs.unsqueeze(0), self.dense_weight) + self.bias
@@ -319,6 +332,11 @@ def _nets(module: nn.Module):
 # --- The learner ---------------------------------------------------------------------
 
 
+def _critic_input(extra: Optional[torch.Tensor], action: torch.Tensor) -> torch.Tensor:
+    """x = a, or [a_base, a] for a residual."""
+    return action if extra is None else torch.cat([extra, action], dim=1)
+
+
 @dataclass
 class Batch:
     obs: torch.Tensor
@@ -363,6 +381,10 @@ class SACLearner:
         self.target_entropy = -self.config.target_entropy_scale * act_dim
         self._build_optimizers()
         self.updates = 0
+        self._critic_loss, self._actor_loss = self._critic_loss_eager, self._actor_loss_eager
+        if self.options.compile:
+            self._critic_loss = torch.compile(self._critic_loss_eager)
+            self._actor_loss = torch.compile(self._actor_loss_eager)
 
     def _build_optimizers(self) -> None:
         cfg = self.config
@@ -392,45 +414,50 @@ class SACLearner:
         return torch.autocast(self.device.type, enabled=False)
 
     def _inputs(self, obs: torch.Tensor):
-        return self.split.split(obs) if self.split is not None else obs
+        if self.split is None or self.options.compile:
+            return obs
+        return self.split.split(obs)
+
+    def _critic_loss_eager(self, obs_in, action, reward, discount, next_in, extra, next_extra, alpha):
+        with self._autocast():
+            with torch.no_grad():
+                next_action, next_log_prob = self.actor.sample(next_in, next_extra)
+                target_q = self.target_critic(next_in, _critic_input(next_extra, next_action)).min(dim=0).values
+                y = reward + discount * (target_q - alpha * next_log_prob)
+            q = self.critic(obs_in, _critic_input(extra, action))
+            return ((q - y.unsqueeze(0)) ** 2).mean(dim=1).sum(), q.detach().mean()
+
+    def _actor_loss_eager(self, obs_in, extra, alpha, log_alpha):
+        with self._autocast():
+            action, log_prob = self.actor.sample(obs_in, extra)
+            q_pi = self.critic(obs_in, _critic_input(extra, action)).mean(dim=0)
+            actor_loss = (alpha * log_prob - q_pi).mean()
+        alpha_loss = -(log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+        return actor_loss, alpha_loss, log_prob.detach()
 
     def update(self, batch: Batch) -> Dict[str, float]:
         alpha = self.alpha.detach()
         obs_in, next_in = self._inputs(batch.obs), self._inputs(batch.next_obs)
-
-        def critic_input(extra, action):
-            return action if extra is None else torch.cat([extra, action], dim=1)
-        with self._autocast():
-            with torch.no_grad():
-                next_action, next_log_prob = self.actor.sample(next_in, batch.next_extra)
-                target_q = self.target_critic(next_in, critic_input(batch.next_extra, next_action)).min(dim=0).values
-                y = batch.reward + batch.discount * (target_q - alpha * next_log_prob)
-            q = self.critic(obs_in, critic_input(batch.extra, batch.action))
-            critic_loss = ((q - y.unsqueeze(0)) ** 2).mean(dim=1).sum()
-
+        critic_loss, q_mean = self._critic_loss(obs_in, batch.action, batch.reward, batch.discount, next_in,
+                                                batch.extra, batch.next_extra, alpha)
         self._step("critic", critic_loss)
 
         self.critic.requires_grad_(False)
-        with self._autocast():
-            action, log_prob = self.actor.sample(obs_in, batch.extra)
-            q_pi = self.critic(obs_in, critic_input(batch.extra, action)).mean(dim=0)
-            actor_loss = (alpha * log_prob - q_pi).mean()
+        actor_loss, alpha_loss, log_prob = self._actor_loss(obs_in, batch.extra, alpha, self.log_alpha)
         self.critic.requires_grad_(True)
-        alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
         self._step("actor", actor_loss, alpha_loss)
 
         with torch.no_grad():
-            tau = self.config.polyak
-            for p, tp in zip(self.critic.parameters(), self.target_critic.parameters()):
-                tp.lerp_(p, tau)
+            critic_params = list(self.critic.parameters())
+            torch._foreach_lerp_(list(self.target_critic.parameters()), critic_params, self.config.polyak)
         self.updates += 1
         return {
             "losses/qf_loss": float(critic_loss.detach()),
             "losses/actor_loss": float(actor_loss.detach()),
             "losses/alpha_loss": float(alpha_loss.detach()),
-            "losses/qf_values": float(q.detach().mean()),
+            "losses/qf_values": float(q_mean),
             "losses/alpha": float(alpha),
-            "losses/entropy": float(-log_prob.detach().mean()),
+            "losses/entropy": float(-log_prob.mean()),
         }
 
     def _step(self, which: str, loss: torch.Tensor, alpha_loss: Optional[torch.Tensor] = None) -> None:

@@ -48,6 +48,16 @@ BASE_FRACTION = 8 / 11
 LEAD_STEPS = 16  # how far simulation may run ahead of the learner
 
 
+COMPILE_MIN_STEPS = 20_000
+
+
+def _use_compile(config: "TrainConfig", device: torch.device) -> bool:
+    if config.compile != "auto":
+        return config.compile == "on"
+    has_compiler = any(shutil.which(cc) for cc in ("g++", "c++", "clang++"))
+    return device.type == "cpu" and has_compiler and config.steps >= COMPILE_MIN_STEPS
+
+
 class TrainError(ValueError):
     """Bad training input; the message names the problem and what is valid."""
 
@@ -81,6 +91,9 @@ class TrainConfig:
     """train as if the song had no fingering labels (then fingering is discovered)"""
     fingering: str = "auto"
     """labels | ot | auto (labels when the song has them, else ot)"""
+    compile: str = "auto"
+    """on | off | auto: torch.compile the learner's losses (auto: on a CPU with a C++
+    compiler, for runs of at least COMPILE_MIN_STEPS, where the compile time pays back)"""
     sac: sac_lib.SACConfig = field(default_factory=sac_lib.SACConfig)
     learner: sac_lib.LearnerOptions = field(default_factory=sac_lib.LearnerOptions)
 
@@ -103,6 +116,8 @@ class TrainConfig:
             raise TrainError(f"--utd must be at least 1, got {self.utd}")
         if self.workers < 1:
             raise TrainError(f"--workers must be at least 1, got {self.workers}")
+        if self.compile not in ("auto", "on", "off"):
+            raise TrainError(f"--compile must be auto, on or off, got {self.compile!r}")
         residual.action_mask([], self.residual_mask)  # validates the name
 
     def reward_weights(self):
@@ -354,8 +369,10 @@ class Trainer:
         saved = _train_state_dir(self.out)
         if saved is not None:  # a resumed run keeps the layout its learner state was saved in
             previous = json.loads((saved / "state.json").read_text())["config"].get("learner")
-            if previous:
+            if previous:  # the parameter layout is kept; whether to compile is decided afresh
+                previous.pop("compile", None)
                 config.learner = sac_lib.LearnerOptions(**previous)
+        config.learner.compile = _use_compile(config, self.device)
         self.learner = sac_lib.SACLearner(
             env.observation_dim, env.action_dim, low, high, config.sac, config.learner,
             sparse_columns, extra_dim, str(self.device), config.seed,

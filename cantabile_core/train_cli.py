@@ -30,6 +30,8 @@ def add_commands(sub) -> None:
     p.add_argument("--fingering", choices=("auto", "labels", "ot"), default="auto",
                    help="the score's labels, or discovered by optimal transport (default: labels if the song has them)")
     p.add_argument("--device", default="auto")
+    p.add_argument("--compile", choices=("auto", "on", "off"), default="auto",
+                   help="torch.compile the learner (auto: on CPU for runs of 20k steps or more)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=cmd_train)
@@ -61,7 +63,7 @@ def cmd_train(args) -> int:
             workers=args.workers, concurrent=not args.sequential, eval_every=args.eval_every,
             checkpoint_every=args.checkpoint_every, residual_alpha=args.alpha, residual_mask=args.residual_mask,
             device=args.device, progress=not args.no_progress, hide_fingering=args.hide_fingering,
-            fingering=args.fingering, sac=sac_config,
+            fingering=args.fingering, compile=args.compile, sac=sac_config,
         )
         if (not song.has_fingering or args.hide_fingering) and args.fingering != "labels":
             print(f"note: training {song.name} without fingering labels: fingering is discovered (--fingering ot)")

@@ -76,11 +76,11 @@ def _random_batch(obs_dim, act_dim, sparse, batch=64, seed=0):
     return sac.Batch(t(obs), t(rng.uniform(-1, 1, (batch, act_dim))), t(rng.normal(size=batch)), torch.full((batch,), 0.8), t(nxt))
 
 
-@pytest.mark.parametrize("bf16", [False, True])
-def test_fast_learner_matches_plain(bf16):
+@pytest.mark.parametrize("bf16,compiled", [(False, False), (True, False), (False, True)])
+def test_fast_learner_matches_plain(bf16, compiled):
     obs_dim, act_dim, sparse = 40, 5, list(range(0, 30))
     fast = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim),
-                          options=sac.LearnerOptions(bf16=bf16), sparse_columns=sparse, seed=1)
+                          options=sac.LearnerOptions(bf16=bf16, compile=compiled), sparse_columns=sparse, seed=1)
     plain = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim),
                            options=sac.LearnerOptions.plain(), sparse_columns=sparse, seed=2)
     for a, b in ((fast.actor, plain.actor), (fast.critic, plain.critic), (fast.target_critic, plain.target_critic)):
@@ -93,10 +93,13 @@ def test_fast_learner_matches_plain(bf16):
         if not bf16:
             assert torch.allclose(q_fast, q_plain, atol=tol)
             assert torch.allclose(fast.actor.mean_action(fast._inputs(batch.obs)), plain.actor.mean_action(batch.obs), atol=tol)
-    # The same update (same noise) moves both to the same weights.
+    # The same update (same noise) moves both to the same weights. Compiled code draws its
+    # noise with its own generator unless told to fall back to eager's, as here.
+    import torch._inductor.config as inductor_config
     for _ in range(3):
         torch.manual_seed(7)
-        loss_fast = fast.update(batch)
+        with inductor_config.patch(fallback_random=True):
+            loss_fast = fast.update(batch)
         torch.manual_seed(7)
         loss_plain = plain.update(batch)
         for key in ("losses/qf_loss", "losses/actor_loss", "losses/alpha"):
