@@ -22,15 +22,17 @@ COLORS = {
 
 
 # From behind and above the player (the hands reach in from +x), the keyboard across the view.
-CAMERA_POSITION = (0.85, 0.0, 0.6)
-CAMERA_LOOK_AT = (0.0, 0.0, 0.02)
+CAMERA_POSITION = (0.62, 0.0, 0.78)
+CAMERA_LOOK_AT = (0.08, 0.0, 0.0)
 
 
-def place_camera(client) -> None:
-    """Per-client camera on connect (viser clients keep their own view afterwards)."""
-    client.camera.up_direction = (0.0, 0.0, 1.0)
-    client.camera.position = CAMERA_POSITION
-    client.camera.look_at = CAMERA_LOOK_AT
+def set_initial_camera(server: viser.ViserServer) -> None:
+    """The pose every new client starts from and "Reset View" returns to. (A camera set per
+    client on connect loses to the pose the client sends when its own view initialises.)"""
+    server.initial_camera.up = (0.0, 0.0, 1.0)
+    server.initial_camera.position = CAMERA_POSITION
+    server.initial_camera.look_at = CAMERA_LOOK_AT
+    server.initial_camera.fov = np.deg2rad(55.0)
 
 
 def classify(realised: Optional[int], target: Optional[int], tau: float = C.VELOCITY_F1_TOLERANCE) -> str:
@@ -52,6 +54,9 @@ class PianoScene:
         self.model = physics.model.ptr
         self.data = physics.data.ptr
         self.scene = ViserMujocoScene(server, self.model, num_envs=1)
+        # mjviser follows the first moving body by shifting the whole scene under it; the
+        # piano is fixed and the key lights are placed in world coordinates, so keep it still.
+        self.scene.camera_tracking_enabled = False
         self._key_geoms = np.asarray([physics.bind(k.geom[0]).element_id for k in piano.keys])
         sizes = self.model.geom_size[self._key_geoms]
         self._boxes = []

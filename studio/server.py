@@ -24,7 +24,7 @@ from cantabile_core.train import METHODS
 
 from studio.jobs import JobError, JobManager
 from studio.library import MAX_UPLOAD_BYTES, Library, LibraryError
-from studio.scene import place_camera
+from studio.scene import set_initial_camera
 from studio.session import SPEEDS, LiveSession
 
 WEB_ASSETS = Path(__file__).resolve().parents[1] / "web_assets"
@@ -43,7 +43,7 @@ class Studio:
         self.viser = viser.ViserServer(host=host, port=viser_port or free_port(host), verbose=False)
         self.viser.gui.configure_theme(show_logo=False, show_share_button=False)
         self.viser.gui.main_panel.minimize()  # the page has its own controls; keep the scene clear
-        self.viser.on_client_connect(place_camera)
+        set_initial_camera(self.viser)
         self.lock = threading.RLock()
         self.render_lock = threading.Lock()
         self.session: Optional[LiveSession] = None

@@ -298,6 +298,12 @@ def test_page_loads_and_scene_draws(page, studio, artifacts_dir):
     print(f"scene drawn after {time.monotonic() - t0:.1f} s: std {std:.1f}, {colours} colours, {solid} solid dark px")
     image.save(artifacts_dir / "studio_scene.png")
 
+    # Headless Chromium renders WebGL in software, and viser says so in a toast over the
+    # scene; close it so the screenshots show what a user with a GPU sees.
+    toast = page.frame_locator("#viewer").locator("#webgl-software-rendering")
+    if toast.count():
+        toast.locator(".mantine-Notification-closeButton").click(timeout=5000)
+        wait_until(lambda: toast.count() == 0, 10, what="the WebGL notice to close")
     # The viewer element as the user sees it (viser's own overlays included).
     viewer_png = page.locator("#viewer").screenshot(path=str(artifacts_dir / "studio_viewer.png"))
     v_std, v_colours, v_solid = image_stats(_rgb(viewer_png))

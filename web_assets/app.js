@@ -147,33 +147,53 @@ function drawRoll() {
   ctx.stroke();
 }
 
+function runningMean(items, key, width) {
+  // Mean of `key` over each item and the `width - 1` before it.
+  return items.map((_, i) => {
+    const window = items.slice(Math.max(0, i - width + 1), i + 1);
+    return window.reduce((a, b) => a + b[key], 0) / window.length;
+  });
+}
+
 function drawLoudness() {
-  // Running mean (over the last 8 matched notes) of commanded target and realised velocity.
+  // The score's commanded loudness (running mean of target velocity over 8 notes) for the
+  // whole song, brighter up to the playhead; the achieved loudness (running mean of the
+  // realised velocity of matched notes) as a line, each matched note as a dot, and every
+  // other onset (wrong key or no target) as a small grey tick at its velocity.
   const canvas = $("loudness");
   canvas.width = canvas.clientWidth;
   const ctx = canvas.getContext("2d");
   const g = rollGeometry($("roll"));
   ctx.clearRect(0, 0, canvas.width, canvas.height);
-  const matched = view.onsets.filter((o) => o.target !== null);
   const y = (v) => canvas.height - 8 - (v / 127) * (canvas.height - 16);
-  const line = (key, color) => {
+  const path = (points, color, width) => {
     ctx.strokeStyle = color;
-    ctx.lineWidth = 2;
+    ctx.lineWidth = width;
     ctx.beginPath();
-    matched.forEach((o, i) => {
-      const window = matched.slice(Math.max(0, i - 7), i + 1);
-      const mean = window.reduce((a, b) => a + b[key], 0) / window.length;
-      i === 0 ? ctx.moveTo(g.x(o.step), y(mean)) : ctx.lineTo(g.x(o.step), y(mean));
-    });
+    points.forEach(([step, v], i) => (i === 0 ? ctx.moveTo(g.x(step), y(v)) : ctx.lineTo(g.x(step), y(v))));
     ctx.stroke();
   };
-  line("target", "#555");
-  line("velocity", "#6b3fa0");
-  ctx.fillStyle = "#555";
+  const notes = [...view.notes].sort((a, b) => a.step - b.step);
+  const written = runningMean(notes, "target", 8).map((v, i) => [notes[i].step, v]);
+  path(written, "#bbb", 2);
+  path(written.filter(([step]) => step <= view.step), "#555", 2);
+  const matched = view.onsets.filter((o) => o.target !== null);
+  path(runningMean(matched, "velocity", 8).map((v, i) => [matched[i].step, v]), "#6b3fa0", 2);
+  ctx.fillStyle = "#6b3fa0";
+  for (const o of matched) {
+    ctx.beginPath();
+    ctx.arc(g.x(o.step), y(o.velocity), 2.5, 0, 2 * Math.PI);
+    ctx.fill();
+  }
+  ctx.fillStyle = "#999";
+  for (const o of view.onsets.filter((o) => o.target === null)) ctx.fillRect(g.x(o.step) - 0.5, y(o.velocity) - 3, 1, 6);
   ctx.font = "10px sans-serif";
+  ctx.fillStyle = "#555";
   ctx.fillText("written (commanded) loudness", 44, 12);
   ctx.fillStyle = "#6b3fa0";
-  ctx.fillText("achieved loudness", 220, 12);
+  ctx.fillText("achieved loudness (matched notes)", 220, 12);
+  ctx.fillStyle = "#999";
+  ctx.fillText("| other onsets", 410, 12);
 }
 
 function hover(event) {
