@@ -124,6 +124,21 @@ def build_actor(config: dict, tensors: Dict[str, torch.Tensor], prefix: str, ext
     return actor
 
 
+def task_config(config: dict, intensity: float = 1.0):
+    """The TaskConfig a checkpoint's policy plays in, at a fixed intensity.
+
+    The fingering mode is the one the policy trained with: a run on a song whose labels
+    were hidden saw the discovered (OT) assignment in its fingering observation, so it
+    plays with `fingering="ot"` even where the song has labels.
+    """
+    from cantabile_core.env import TaskConfig
+
+    task = {**config["task"], "intensity": intensity, "intensity_randomization": False}
+    if str(config.get("fingering", "")).startswith("ot"):
+        task["fingering"] = "ot"
+    return TaskConfig(**task)
+
+
 def load_policy(directory: Path, env) -> Callable[[np.ndarray], np.ndarray]:
     """A deterministic policy (mean action) for `env` from a checkpoint directory."""
     ckpt = load_checkpoint(directory)

@@ -11,7 +11,7 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from cantabile_core import checkpoints, metrics, rollout
-from cantabile_core.env import CantabileEnv, TaskConfig
+from cantabile_core.env import CantabileEnv
 
 SWEEP = tuple(np.round(np.arange(0.5, 1.5001, 0.1), 2))
 
@@ -28,8 +28,7 @@ def method_label(config: dict) -> str:
 
 
 def _env_for(song, config: dict, intensity: float) -> CantabileEnv:
-    task = TaskConfig(**{**config["task"], "intensity": intensity, "intensity_randomization": False})
-    return CantabileEnv(song, task, seed=0)
+    return CantabileEnv(song, checkpoints.task_config(config, intensity), seed=0)
 
 
 class _one_thread:

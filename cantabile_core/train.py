@@ -425,7 +425,8 @@ class Trainer:
                 "low": env.action_low.tolist(), "high": env.action_high.tolist(),
             },
             "reward": {"lambda_vel": lambda_vel, "lambda_onset": lambda_onset},
-            "task": asdict(cfg.task_config()),
+            "task": {**asdict(cfg.task_config()), "fingering": self.eval_env.task.fingering_mode
+                     if self.eval_env.task.fingering_mode in ("ot", "labels") else cfg.fingering},
             "sac": cfg.sac.to_dict(),
             "residual": None,
             "device": str(self.device),

@@ -51,8 +51,7 @@ class LiveSession:
         self.policy_entry = policy
         config = TaskConfig(intensity=intensity)
         if policy.path is not None:
-            config = TaskConfig(**{**checkpoints.load_checkpoint(policy.path).config["task"],
-                                   "intensity": intensity, "intensity_randomization": False})
+            config = checkpoints.task_config(checkpoints.load_checkpoint(policy.path).config, intensity)
         self.env = CantabileEnv(song, config, seed=0)
         self.policy: Callable = checkpoints.load_policy(policy.path, self.env) if policy.path else rollout.zero_policy(self.env)
         self.lock = threading.RLock()

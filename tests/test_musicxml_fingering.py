@@ -153,3 +153,17 @@ def test_discovered_fingering_in_the_environment():
     start = sum(list(env.observation_layout.values())[: list(env.observation_layout).index("fingering")])
     assignment = obs[start : start + 10]
     assert assignment.sum() == 3  # three keys, three distinct fingertips
+
+
+def test_a_checkpoint_trained_with_hidden_labels_plays_with_discovered_fingering():
+    """Evaluation and the studio rebuild the task a policy trained in: labels hidden means
+    its fingering observation was the OT assignment, even on a song that has labels."""
+    from cantabile_core import checkpoints
+    from cantabile_core.env import TaskConfig
+    from dataclasses import asdict
+
+    task = asdict(TaskConfig(intensity_randomization=True))  # fingering "auto", as older runs wrote it
+    hidden = checkpoints.task_config({"task": task, "fingering": "ot (labels hidden)"}, intensity=1.2)
+    assert hidden.fingering == "ot" and hidden.intensity == 1.2 and not hidden.intensity_randomization
+    labelled = checkpoints.task_config({"task": task, "fingering": "labels"})
+    assert labelled.fingering == "auto"
