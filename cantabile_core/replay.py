@@ -11,6 +11,7 @@ import json
 import os
 import shutil
 import tempfile
+import threading
 from pathlib import Path
 from typing import Dict, Optional
 
@@ -35,6 +36,9 @@ class ReplayBuffer:
         self.size = 0
         self.rng = np.random.default_rng(seed)
         self._open: Dict[int, int] = {}  # worker -> slot of its last transition awaiting a next obs
+        # add() and the index choice in sample() may run on different threads (the trainer
+        # samples ahead on a background thread); the row gather itself runs outside the lock.
+        self._lock = threading.Lock()
 
     def _claim(self) -> int:
         slot = self.ptr
@@ -64,6 +68,10 @@ class ReplayBuffer:
         worker: int = 0,
     ) -> None:
         """Adds (s, a, r, s'); consecutive calls of one worker must follow its episode."""
+        with self._lock:
+            self._add(obs, action, reward, next_obs, terminated, truncated, extra, next_extra, worker)
+
+    def _add(self, obs, action, reward, next_obs, terminated, truncated, extra, next_extra, worker) -> None:
         slot = self._claim()
         self.obs[slot] = obs
         self.action[slot] = action
@@ -93,11 +101,12 @@ class ReplayBuffer:
         return int(np.count_nonzero(self.valid()))
 
     def sample(self, batch_size: int) -> Dict[str, np.ndarray]:
-        valid = np.flatnonzero(self.valid())
-        if len(valid) == 0:
-            raise RuntimeError("replay buffer holds no complete transition yet")
-        idx = valid[self.rng.integers(0, len(valid), size=batch_size)]
-        nxt = self.next_slot[idx]
+        with self._lock:
+            valid = np.flatnonzero(self.valid())
+            if len(valid) == 0:
+                raise RuntimeError("replay buffer holds no complete transition yet")
+            idx = valid[self.rng.integers(0, len(valid), size=batch_size)]
+            nxt = self.next_slot[idx]
         batch = {
             "obs": self.obs[idx].astype(np.float32),
             "action": self.action[idx],

@@ -23,6 +23,7 @@ import os
 import queue as queue_lib
 import shutil
 import tempfile
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -385,6 +386,7 @@ class Trainer:
         self.wall_offset = 0.0
         self.last_losses: Dict[str, float] = {}
         self.last_return: Optional[float] = None
+        self._prefetch: Optional["_Prefetcher"] = None
         self.learner_wait_s = 0.0  # time the learner sat idle waiting for simulation
         self.base_at = int(round(config.steps * BASE_FRACTION)) if config.method != "residual" else None
         from cantabile_core.replay import ReplayBuffer
@@ -593,8 +595,12 @@ class Trainer:
             bar.set_postfix(sps=f"{self._sps():.1f}", ret="-" if self.last_return is None else f"{self.last_return:.1f}")
 
     def _learn(self) -> None:
-        for _ in range(max(self._owed_updates(), 0)):
-            self.last_losses = self.learner.update(self._batch())
+        owed = max(self._owed_updates(), 0)
+        if owed and self.config.concurrent and self._prefetch is None:
+            self._prefetch = _Prefetcher(self._batch)
+        for _ in range(owed):
+            batch = self._prefetch.get() if self._prefetch is not None else self._batch()
+            self.last_losses = self.learner.update(batch)
 
     def _run_sequential(self, bar) -> None:
         sim = Simulator(self.config, 0, self.base_state, self.worker_episodes.get(0, 0))
@@ -655,6 +661,9 @@ class Trainer:
                     self._progress(bar, 1)
                     allowed.value = self._allowance()
         finally:
+            if self._prefetch is not None:
+                self._prefetch.close()
+                self._prefetch = None
             stop.set()
             for p in procs:
                 p.join(timeout=10)
@@ -667,6 +676,51 @@ class Trainer:
         if self.steps < warmup:
             return warmup + LEAD_STEPS
         return max(self.steps, warmup + self.learner.updates // self.config.utd) + LEAD_STEPS
+
+
+class _Prefetcher:
+    """Samples the next batches on a background thread while the learner updates.
+
+    Gathering 2 x 256 random rows of the float16 replay and widening them to float32 takes
+    about 4 ms at a few hundred thousand transitions; the update's kernels release the GIL,
+    so on the core the simulation leaves mostly idle the gather overlaps the update. A batch
+    is at most `depth` updates older than the buffer's newest transitions.
+    """
+
+    def __init__(self, sample, depth: int = 2):
+        self._sample = sample
+        self._queue: "queue_lib.Queue" = queue_lib.Queue(maxsize=depth)
+        self._stop = threading.Event()
+        self._error: Optional[BaseException] = None
+        self._thread = threading.Thread(target=self._run, name="batch-prefetch", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                batch = self._sample()
+                while not self._stop.is_set():
+                    try:
+                        self._queue.put(batch, timeout=0.1)
+                        break
+                    except queue_lib.Full:
+                        continue
+        except BaseException as error:  # handed to the learner, which raises it
+            self._error = error
+
+    def get(self) -> sac_lib.Batch:
+        while True:
+            try:
+                return self._queue.get(timeout=0.5)
+            except queue_lib.Empty:
+                if self._error is not None:
+                    raise RuntimeError(f"batch sampling failed: {self._error!r}") from self._error
+                if not self._thread.is_alive():
+                    raise RuntimeError("the batch sampling thread stopped")
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
 
 
 def train(config: TrainConfig) -> Path:

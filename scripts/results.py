@@ -16,7 +16,8 @@ from cantabile_core import constants as C
 from cantabile_core.performance import atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parents[1]
-ORDER = ("robopianist", "e2e", "residual_rp", "residual_e2e", "e2e_ir")
+ORDER = ("robopianist", "e2e", "residual_rp", "residual_e2e", "e2e_ir", "e2e_ot")
+FINGERING_BIN = 10_000  # steps per bin of the discovered-fingering reward curve
 
 
 def shipped():
@@ -44,8 +45,30 @@ def collect():
         sweeps = [evaluation.intensity_sweep(song, d) for d in dirs if checkpoints.load_checkpoint(d).config.get("intensity_randomization")]
         for sweep in sweeps:
             sweep["checkpoint"] = str(Path(sweep["checkpoint"]).relative_to(ROOT))
-        data["songs"][song_name] = {"rows": rows, "sweeps": sweeps}
+        data["songs"][song_name] = {"rows": rows, "sweeps": sweeps, "fingering": fingering_comparison(dirs, rows)}
     return data
+
+
+def fingering_curve(directory: Path):
+    """Mean per-step OT fingering reward of the training episodes in each FINGERING_BIN steps."""
+    bins = {}
+    for r in checkpoints.read_metrics(directory):
+        if "reward/fingering_reward" in r and r.get("episode_length"):
+            bins.setdefault(r["step"] // FINGERING_BIN, []).append(r["reward/fingering_reward"] / r["episode_length"])
+    return [{"steps_from": b * FINGERING_BIN, "steps_to": (b + 1) * FINGERING_BIN, "episodes": len(v),
+             "mean_per_step": sum(v) / len(v)} for b, v in sorted(bins.items())]
+
+
+def fingering_comparison(dirs, rows):
+    """The e2e policy trained with the song's labels against the one trained with them hidden."""
+    by_name = {d.name: (d, r) for d, r in zip(dirs, rows)}
+    if "e2e_ot" not in by_name:
+        return None
+    out = {"curve": fingering_curve(by_name["e2e_ot"][0]), "ot": by_name["e2e_ot"][1]["note_f1"],
+           "ot_steps": by_name["e2e_ot"][1]["train_steps"], "budget": by_name["e2e_ot"][1]["budget_steps"]}
+    if "e2e" in by_name:
+        out.update(labels=by_name["e2e"][1]["note_f1"], labels_steps=by_name["e2e"][1]["train_steps"])
+    return out
 
 
 def _f(v, d=3):
@@ -90,6 +113,22 @@ def render(data) -> str:
                       "| commanded c | achieved | Vel F1 vs commanded | matched onsets |", "|---|---|---|---|"]
             for s in sweep["rows"]:
                 lines.append(f"| {s['commanded']:.1f} | {_f(s['achieved'])} | {_f(s['velocity_f1'])} | {s['matched_onsets']} |")
+        fing = block.get("fingering")
+        if fing:
+            lines += ["", "Discovered fingering: the `e2e_ot` row trained with the song's fingering labels hidden "
+                      "(`--hide-fingering`, so `--fingering ot`), beside `e2e` trained with them.", ""]
+            if "labels" in fing:
+                gap = fing["ot"] - fing["labels"]
+                full = fing["ot_steps"] >= fing["budget"] and fing["labels_steps"] >= fing["budget"]
+                verdict = (("within" if abs(gap) <= 0.1 else "not within") + " 0.1 at the full cpu budget") if full else \
+                    "not yet a test of the 0.1 criterion: it applies at the full cpu budget"
+                lines.append(f"Note F1 with labels {_f(fing['labels'])} ({fing['labels_steps']:,} steps), discovered "
+                             f"{_f(fing['ot'])} ({fing['ot_steps']:,} steps): difference {gap:+.3f}, {verdict}.")
+            lines += ["", "Its OT fingering reward over training (mean per control step of the training episodes; "
+                      "the first 5,000 steps are random warm-up actions):", "",
+                      "| steps | episodes | OT fingering reward per step |", "|---|---|---|"]
+            for b in fing["curve"]:
+                lines.append(f"| {b['steps_from']:,}-{b['steps_to']:,} | {b['episodes']} | {b['mean_per_step']:.3f} |")
         lines.append("")
     lines += ["## Where the small budget falls short", "", SHORTFALL, "",
               "<!-- results-json", json.dumps(data, sort_keys=True), "-->", ""]

@@ -50,3 +50,15 @@ def test_eval_reproduces_results_exactly(song_name):
     for sweep in block["sweeps"]:
         again = evaluation.intensity_sweep(song, ROOT / sweep["checkpoint"])
         assert again["rows"] == sweep["rows"]
+
+
+def test_fingering_curve_reproduces_from_the_shipped_metrics_log():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("results_script", ROOT / "scripts" / "results.py")
+    results = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(results)
+    for song_name, block in embedded()["songs"].items():
+        if block.get("fingering"):
+            ot_dir = ROOT / "checkpoints" / song_name / "e2e_ot"
+            assert results.fingering_curve(ot_dir) == block["fingering"]["curve"]
