@@ -17,8 +17,10 @@ import numpy as np
 from dm_control.utils.rewards import tolerance
 from scipy.optimize import linear_sum_assignment
 
-# A Shadow Hand fingertip reaches about 0.2 m from the others' centre before the forearm
-# has to slide (placeholder until measured on the model's workspace).
+# A key counts as within a hand's reach when it is at most 0.2 m from the centroid of that
+# hand's fingertips: a little more than an octave (7 white keys x 23.5 mm = 0.165 m), the
+# span a pianist's hand covers without moving the arm. A design choice, not a measurement
+# of the Shadow Hand's workspace; `assign(..., reach=...)` takes another value.
 REACH = 0.2  # m
 OUT_OF_REACH = 10.0  # m-equivalent cost: any in-reach assignment is cheaper
 FINGER_CLOSE = 0.01  # m, RoboPianist's _FINGER_CLOSE_ENOUGH_TO_KEY
