@@ -126,6 +126,12 @@ class LiveSession:
     # The loop.
 
     def _loop(self) -> None:
+        import torch
+
+        # One intra-op thread, set here: OpenMP's thread count is per calling thread, so a
+        # setting made on the main thread does not reach this one. With it the performance
+        # is bit-identical to the rollout `cantabile eval` scores at the same c.
+        torch.set_num_threads(1)
         next_tick = time.perf_counter()
         while not self._stop.is_set():
             if not self.playing or self.finished:

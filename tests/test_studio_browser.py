@@ -301,8 +301,8 @@ def test_page_loads_and_scene_draws(page, studio, artifacts_dir):
     # Headless Chromium renders WebGL in software, and viser says so in a toast over the
     # scene; close it so the screenshots show what a user with a GPU sees.
     toast = page.frame_locator("#viewer").locator("#webgl-software-rendering")
-    if toast.count():
-        toast.locator(".mantine-Notification-closeButton").click(timeout=5000)
+    if toast.count():  # a DOM click: the notice is still sliding in, which stalls a pointer click
+        toast.locator(".mantine-Notification-closeButton").evaluate("button => button.click()")
         wait_until(lambda: toast.count() == 0, 10, what="the WebGL notice to close")
     # The viewer element as the user sees it (viser's own overlays included).
     viewer_png = page.locator("#viewer").screenshot(path=str(artifacts_dir / "studio_viewer.png"))
@@ -383,21 +383,36 @@ def test_intensity_slider_changes_commanded_targets(page, studio):
     assert float(page.input_value("#intensity")) == pytest.approx(c)
 
 
+def _evaluated_onsets(c: float):
+    """The onsets `cantabile eval` scores for the studio's default policy at intensity c."""
+    from cantabile_core import checkpoints, evaluation, rollout, songs
+    from studio.library import Library
+
+    policy = Library(Path(tempfile.mkdtemp()), None).default_policy(SONG)
+    with evaluation._one_thread():
+        env = evaluation._env_for(songs.load(SONG), checkpoints.load_checkpoint(policy.path).config, c)
+        result = rollout.rollout(env, checkpoints.load_policy(policy.path, env), seed=0)
+    return [(step, key, velocity) for step, key, velocity, _ in result.performance.onsets]
+
+
 def test_velocity_response_to_intensity(page, studio, artifacts_dir):
-    """Plays the song at c=0.5 and at c=1.5 (4x speed, restart in between) and compares the
-    realised velocities. Asserts louder playing only when both windows have matched onsets."""
+    """Plays the song at c=0.5 and at c=1.5 (4x speed, restart in between). The studio's
+    performance is the one `cantabile eval` scores at that c, onset for onset, and the
+    shipped intensity-randomised policy plays its matched notes louder at 1.5."""
     set_speed(page, studio, 4.0)
     windows = {}
     try:
         for c in (0.5, 1.5):
             set_intensity(page, studio, c)
             generation = restart(page, studio)
-            wait_until(lambda: page.evaluate(f"view.state.generation === {generation} && view.state.finished"), 90,
+            wait_until(lambda: page.evaluate(f"view.state.generation === {generation} && view.state.finished"), 300,
                        interval=0.5, what=f"the song to finish at c={c}")
             assert "(finished)" in page.inner_text("#progress")
             roll = studio.api("/api/roll")
             assert roll["generation"] == generation and roll["step"] == roll["steps"]
             onsets = roll["onsets"]
+            assert [(o["step"], o["key"], o["velocity"]) for o in onsets] == _evaluated_onsets(c), \
+                f"the studio's performance at c={c} differs from the evaluated rollout"
             held = []
             if onsets:
                 held = wait_until(lambda: page.evaluate(f"view.generation === {generation} && "
@@ -428,10 +443,8 @@ def test_velocity_response_to_intensity(page, studio, artifacts_dir):
     (artifacts_dir / "studio_velocity_response.json").write_text(json.dumps(windows, indent=2) + "\n")
     print("velocity response:", json.dumps(windows))
     low, high = windows[0.5], windows[1.5]
-    if low["matched"] and high["matched"]:
-        assert high["mean_velocity_matched"] > low["mean_velocity_matched"], windows
-    else:
-        print("not asserted: the policy produced no matched onsets in at least one window")
+    assert low["matched"] and high["matched"], f"the shipped policy matched no onset in a window: {windows}"
+    assert high["mean_velocity_matched"] > low["mean_velocity_matched"], windows
 
 
 def test_audio_renders_and_plays(page, studio):
