@@ -24,7 +24,9 @@ def method_label(config: dict) -> str:
     if config.get("residual"):
         return f"residual_{'rp' if config['residual']['base']['method'] == 'robopianist' else 'e2e'}"
     label = config["method"]
-    return label + ("_ir" if config.get("intensity_randomization") else "")
+    label += "_ir" if config.get("intensity_randomization") else ""
+    # trained with the song's fingering labels hidden (discovered fingering on a labelled song)
+    return label + ("_ot" if "labels hidden" in str(config.get("fingering", "")) else "")
 
 
 def _env_for(song, config: dict, intensity: float) -> CantabileEnv:

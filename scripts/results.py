@@ -68,6 +68,12 @@ def fingering_comparison(dirs, rows):
            "ot_steps": by_name["e2e_ot"][1]["train_steps"], "budget": by_name["e2e_ot"][1]["budget_steps"]}
     if "e2e" in by_name:
         out.update(labels=by_name["e2e"][1]["note_f1"], labels_steps=by_name["e2e"][1]["train_steps"])
+        # The same comparison at equal steps, from each run's own periodic evaluation.
+        evals = [{r["step"]: r["eval/note_f1"] for r in checkpoints.read_metrics(by_name[name][0]) if "eval/note_f1" in r}
+                 for name in ("e2e", "e2e_ot")]
+        common = sorted(set(evals[0]) & set(evals[1]))
+        if common:
+            out["equal_steps"] = {"step": common[-1], "labels": evals[0][common[-1]], "ot": evals[1][common[-1]]}
     return out
 
 
@@ -124,6 +130,11 @@ def render(data) -> str:
                     "not yet a test of the 0.1 criterion: it applies at the full cpu budget"
                 lines.append(f"Note F1 with labels {_f(fing['labels'])} ({fing['labels_steps']:,} steps), discovered "
                              f"{_f(fing['ot'])} ({fing['ot_steps']:,} steps): difference {gap:+.3f}, {verdict}.")
+                same = fing.get("equal_steps")
+                if same:
+                    lines.append(f"At equal steps ({same['step']:,}), the runs' own periodic evaluations "
+                                 f"(`eval/note_f1` in their metrics logs) give {_f(same['labels'])} with labels and "
+                                 f"{_f(same['ot'])} discovered.")
             lines += ["", "Its OT fingering reward over training (mean per control step of the training episodes; "
                       "the first 5,000 steps are random warm-up actions):", "",
                       "| steps | episodes | OT fingering reward per step |", "|---|---|---|"]
