@@ -27,7 +27,10 @@ from studio.library import MAX_UPLOAD_BYTES, Library, LibraryError
 from studio.scene import set_initial_camera
 from studio.session import SPEEDS, LiveSession
 
-WEB_ASSETS = Path(__file__).resolve().parents[1] / "web_assets"
+import web_assets
+
+WEB_ASSETS = Path(web_assets.__file__).resolve().parent
+ASSET_SUFFIXES = (".html", ".js", ".css")
 DEFAULT_DATA_DIR = Path.home() / ".cantabile" / "studio"
 
 
@@ -158,7 +161,7 @@ def create_app(studio: Studio) -> FastAPI:
 
     @app.get("/assets/{name}")
     def asset(name: str):
-        allowed = {p.name: p for p in WEB_ASSETS.iterdir() if p.is_file()}
+        allowed = {p.name: p for p in WEB_ASSETS.iterdir() if p.is_file() and p.suffix in ASSET_SUFFIXES}
         if name not in allowed:
             bad(f"no asset {name!r}", 404)
         return FileResponse(allowed[name])

@@ -1,0 +1,24 @@
+"""Cantabile: dynamics-aware bimanual robotic piano performance on RoboPianist."""
+
+import contextlib
+import sys
+import warnings
+
+# robopianist imports a GLFW viewer and pydub it never uses here; on a headless
+# machine they only warn, so keep those warnings out of every command's output.
+warnings.filterwarnings("ignore", message=".*DISPLAY environment variable.*")
+warnings.filterwarnings("ignore", message=".*Couldn't find ffmpeg.*")
+warnings.filterwarnings("ignore", message=".*audioop.*", category=DeprecationWarning)
+# torch.compile's import chain touches torch.jit.script_method, which warns on every import.
+warnings.filterwarnings("ignore", message=".*torch.jit.script_method.*", category=DeprecationWarning)
+
+# pyfluidsynth prints where it found its library to stdout whenever the CI
+# variable is set; that line would corrupt every `--json` output. Import it
+# once here with stdout sent to stderr, so later imports find it cached.
+with contextlib.redirect_stdout(sys.stderr):
+    try:
+        import fluidsynth  # noqa: F401
+    except ImportError:  # the audio module reports a missing library itself
+        pass
+
+__version__ = "0.1.0"

@@ -1,0 +1,173 @@
+"""Checkpoint directories: weights in safetensors, a JSON config, the metrics log.
+
+    DIR/config.json       song, method, observation layout and dims, action names and
+                          bounds, reward weights, residual alpha/mask/base, steps, seed,
+                          package version
+    DIR/policy.safetensors  actor weights (and, for a residual, the frozen base actor's,
+                          so a residual checkpoint is self-contained)
+    DIR/metrics.jsonl     the training log
+    DIR/train_state/      (runs only) learner and replay state for resuming
+
+Every file is replaced atomically (temporary file + rename), weights before config, and
+both carry the step count, so a kill at any moment leaves the previous checkpoint or the
+new one, never a mix (a mismatch is detected and reported).
+"""
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Dict, Optional
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save
+
+from cantabile_core import __version__
+from cantabile_core.performance import atomic_write_bytes
+
+FORMAT_VERSION = 1
+CONFIG = "config.json"
+WEIGHTS = "policy.safetensors"
+METRICS = "metrics.jsonl"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message says why."""
+
+
+@dataclass
+class Checkpoint:
+    path: Path
+    config: dict
+    tensors: Dict[str, torch.Tensor]
+
+
+def save_checkpoint(directory: Path, config: dict, tensors: Dict[str, torch.Tensor]) -> None:
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    config = dict(config, format_version=FORMAT_VERSION, package_version=__version__)
+    metadata = {"steps": str(config["steps"])}
+    data = save({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, metadata=metadata)
+    atomic_write_bytes(directory / WEIGHTS, data)
+    atomic_write_bytes(directory / CONFIG, (json.dumps(config, indent=2) + "\n").encode())
+
+
+def is_checkpoint(directory: Path) -> bool:
+    return (Path(directory) / CONFIG).is_file() and (Path(directory) / WEIGHTS).is_file()
+
+
+def load_checkpoint(directory: Path) -> Checkpoint:
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise CheckpointError(f"no checkpoint at {directory}: not a directory")
+    for name in (CONFIG, WEIGHTS):
+        if not (directory / name).is_file():
+            raise CheckpointError(f"{directory} is not a checkpoint: {name} is missing")
+    try:
+        config = json.loads((directory / CONFIG).read_text())
+    except json.JSONDecodeError as error:
+        raise CheckpointError(f"{directory / CONFIG} is not valid JSON: {error}") from None
+    try:
+        tensors = load_file(str(directory / WEIGHTS))
+        from safetensors import safe_open
+
+        with safe_open(str(directory / WEIGHTS), "pt") as f:
+            weight_steps = (f.metadata() or {}).get("steps")
+    except Exception as error:
+        raise CheckpointError(f"{directory / WEIGHTS} is not readable safetensors: {error}") from None
+    if weight_steps is not None and str(config.get("steps")) != weight_steps:
+        raise CheckpointError(
+            f"{directory}: config is at step {config.get('steps')} but weights at step {weight_steps}"
+        )
+    return Checkpoint(directory, config, tensors)
+
+
+def read_metrics(directory: Path):
+    """The metrics log as a list of dicts; a torn last line (a kill mid-write) is skipped."""
+    path = Path(directory) / METRICS
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+def check_compatible(config: dict, env) -> None:
+    want = int(config["observation"]["dim"])
+    if want != env.observation_dim:
+        raise CheckpointError(
+            f"checkpoint expects observations of shape ({want},) but song {env.song.name!r} gives "
+            f"({env.observation_dim},); layouts: checkpoint {config['observation']['layout']} vs "
+            f"song {env.observation_layout}"
+        )
+    if int(config["action"]["dim"]) != env.action_dim:
+        raise CheckpointError(
+            f"checkpoint acts with shape ({config['action']['dim']},) but the environment expects ({env.action_dim},)"
+        )
+
+
+def build_actor(config: dict, tensors: Dict[str, torch.Tensor], prefix: str, extra_dim: int = 0):
+    from cantabile_core import sac
+
+    sac_config = sac.SACConfig(**config["sac"])
+    obs_dim, act_dim = int(config["observation"]["dim"]), int(config["action"]["dim"])
+    low = config["action"]["low"] if prefix == "base" or not extra_dim else [-1.0] * act_dim
+    high = config["action"]["high"] if prefix == "base" or not extra_dim else [1.0] * act_dim
+    actor = sac.Actor(obs_dim, act_dim, low, high, sac_config, None, extra_dim)
+    state = {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
+    actor.load_state_dict(state)
+    actor.eval()
+    return actor
+
+
+def task_config(config: dict, intensity: float = 1.0):
+    """The TaskConfig a checkpoint's policy plays in, at a fixed intensity.
+
+    The fingering mode is the one the policy trained with: a run on a song whose labels
+    were hidden saw the discovered (OT) assignment in its fingering observation, so it
+    plays with `fingering="ot"` even where the song has labels.
+    """
+    from cantabile_core.env import TaskConfig
+
+    task = {**config["task"], "intensity": intensity, "intensity_randomization": False}
+    if str(config.get("fingering", "")).startswith("ot"):
+        task["fingering"] = "ot"
+    return TaskConfig(**task)
+
+
+def load_policy(directory: Path, env) -> Callable[[np.ndarray], np.ndarray]:
+    """A deterministic policy (mean action) for `env` from a checkpoint directory."""
+    ckpt = load_checkpoint(directory)
+    check_compatible(ckpt.config, env)
+    return policy_from(ckpt.config, ckpt.tensors, env)
+
+
+def policy_from(config: dict, tensors: Dict[str, torch.Tensor], env) -> Callable[[np.ndarray], np.ndarray]:
+    """The deterministic policy that a checkpoint config and its tensors describe."""
+    from cantabile_core import residual
+
+    if config.get("residual"):
+        res = config["residual"]
+        base = build_actor(config, tensors, "base")
+        actor = build_actor(config, tensors, "actor", extra_dim=env.action_dim)
+        mask = np.asarray(res["mask"], dtype=np.float32)
+
+        @torch.no_grad()
+        def policy(observation: np.ndarray) -> np.ndarray:
+            o = torch.as_tensor(observation, dtype=torch.float32).unsqueeze(0)
+            a_base = base.mean_action(o)
+            a_res = actor.mean_action(o, a_base)
+            return residual.compose(a_base[0].numpy(), a_res[0].numpy(), mask, env.action_low, env.action_high, res["alpha"])
+
+        return policy
+    actor = build_actor(config, tensors, "actor")
+
+    @torch.no_grad()
+    def policy(observation: np.ndarray) -> np.ndarray:
+        return actor.mean_action(torch.as_tensor(observation, dtype=torch.float32).unsqueeze(0))[0].numpy()
+
+    return policy

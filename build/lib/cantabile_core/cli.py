@@ -1,0 +1,167 @@
+"""The `cantabile` command line: songs, score-metrics, rollout (and the trainer's commands)."""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+from cantabile_core import constants as C
+
+EXIT_BAD_INPUT = 2
+
+
+class UsageError(Exception):
+    """Bad input from the user: printed without a traceback, exit code 2."""
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return value
+
+
+def _load_song(name: str):
+    from cantabile_core import songs
+
+    try:
+        return songs.load(name)
+    except songs.SongError as error:
+        raise UsageError(str(error)) from None
+
+
+def cmd_songs(args) -> int:
+    from cantabile_core import songs
+
+    if args.expressive:
+        infos = [s.info() for s in songs.expressive_songs(args.pig_dir)]
+        if not infos and not args.json:
+            print(
+                "no PIG songs found: point --pig-dir (or $CANTABILE_PIG_DIR) at a preprocessed "
+                "PIG directory (robopianist preprocess output) or the raw data set"
+            )
+    else:
+        infos = [songs.load(name).info() for name in songs.available()]
+    if args.json:
+        print(json.dumps([i.to_dict() for i in infos], indent=2))
+        return 0
+    header = f"{'name':<26}{'duration_s':>11}{'notes':>7}{'vel_mean':>10}{'vel_std':>9}  {'fingering':<10}source"
+    print(header)
+    for i in infos:
+        print(
+            f"{i.name:<26}{i.duration_s:>11.2f}{i.notes:>7}{i.velocity_mean:>10.1f}{i.velocity_std:>9.1f}  "
+            f"{'yes' if i.has_fingering else 'no':<10}{i.source}"
+        )
+    return 0
+
+
+def _print_metrics(scores: dict, as_json: bool) -> None:
+    from cantabile_core.metrics import METRIC_KEYS
+
+    if as_json:
+        print(json.dumps({k: scores[k] for k in METRIC_KEYS}))
+        return
+    for key in METRIC_KEYS:
+        value = scores[key]
+        print(f"{key:<15}{'n/a (nothing matched)' if value is None else f'{value:.4f}'}")
+
+
+def cmd_score_metrics(args) -> int:
+    from cantabile_core import metrics
+
+    try:
+        reference = metrics.load_midi(args.reference)
+        performance = metrics.load_midi(args.performance, require_notes=False)
+    except metrics.MidiError as error:
+        raise UsageError(str(error)) from None
+    _print_metrics(metrics.score_midi(reference, performance, args.tau), args.json)
+    return 0
+
+
+def _policy(args, env):
+    from cantabile_core import rollout
+
+    if getattr(args, "checkpoint", None):
+        from cantabile_core import checkpoints
+
+        try:
+            return checkpoints.load_policy(args.checkpoint, env)
+        except checkpoints.CheckpointError as error:
+            raise UsageError(str(error)) from None
+    if args.policy == "zero":
+        return rollout.zero_policy(env)
+    return rollout.random_policy(env, args.seed)
+
+
+def cmd_rollout(args) -> int:
+    from cantabile_core import env as env_lib, rollout
+
+    song = _load_song(args.song)
+    if not song.has_fingering:
+        print(f"note: {song.name} carries no fingering labels; the label-based fingering reward is disabled for it "
+              "and fingering is discovered by optimal transport instead", file=sys.stderr)
+    try:
+        env = env_lib.CantabileEnv(song, env_lib.TaskConfig(intensity=args.intensity), seed=args.seed)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    result = rollout.rollout(env, _policy(args, env), seed=args.seed)
+    scores = rollout.write_rollout(result, args.out, args.tau)
+    print(f"wrote {args.out}/performance.mid, reference.mid, performance.wav, reference.wav, metrics.json")
+    _print_metrics(scores, False)
+    print(f"{'onsets':<15}{scores['executed_onsets']} executed / {scores['score_onsets']} in the score, {result.steps} steps")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cantabile", description="Dynamics-aware robotic piano performance.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("songs", help="list the available songs")
+    p.add_argument("--json", action="store_true", help="print a JSON list")
+    p.add_argument("--expressive", action="store_true", help="list the Expressive subset of PIG")
+    p.add_argument("--pig-dir", type=Path, default=None, help="PIG directory (else $CANTABILE_PIG_DIR)")
+    p.set_defaults(func=cmd_songs)
+
+    p = sub.add_parser("score-metrics", help="score a performance MIDI against a reference MIDI")
+    p.add_argument("--reference", type=Path, required=True)
+    p.add_argument("--performance", type=Path, required=True)
+    p.add_argument("--tau", type=_positive, default=C.VELOCITY_F1_TOLERANCE, help="Velocity F1 tolerance")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_score_metrics)
+
+    p = sub.add_parser("rollout", help="play one deterministic episode and write MIDI, WAV and metrics")
+    p.add_argument("--song", required=True, help="song name (see `cantabile songs`) or a .mid path")
+    p.add_argument("--policy", choices=("zero", "random"), default="zero")
+    p.add_argument("--checkpoint", type=Path, default=None, help="a trained checkpoint directory")
+    p.add_argument("--intensity", type=_positive, default=C.INTENSITY_DEFAULT)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tau", type=_positive, default=C.VELOCITY_F1_TOLERANCE)
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(func=cmd_rollout)
+
+    from cantabile_core import sweep_cli, train_cli
+
+    train_cli.add_commands(sub)
+    sweep_cli.add_commands(sub)
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except UsageError as error:
+        print(f"cantabile: error: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    # Run the imported module's main, so its exception classes are the ones raised.
+    from cantabile_core import cli as _cli
+
+    sys.exit(_cli.main())

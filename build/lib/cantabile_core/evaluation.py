@@ -1,0 +1,148 @@
+"""Evaluation: the main comparison table, the tolerance table and the intensity sweep.
+
+Every row is one deterministic rollout (mean action, seed 0 initial state) of one
+checkpoint, scored with the six metrics; relative change is against the row whose
+method is `robopianist` (the RoboPianist-reward baseline), when there is one.
+"""
+
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+from cantabile_core import checkpoints, metrics, rollout
+from cantabile_core.env import CantabileEnv
+
+SWEEP = tuple(np.round(np.arange(0.5, 1.5001, 0.1), 2))
+
+
+class EvalError(ValueError):
+    pass
+
+
+def method_label(config: dict) -> str:
+    if config.get("residual"):
+        return f"residual_{'rp' if config['residual']['base']['method'] == 'robopianist' else 'e2e'}"
+    label = config["method"]
+    label += "_ir" if config.get("intensity_randomization") else ""
+    # trained with the song's fingering labels hidden (discovered fingering on a labelled song)
+    return label + ("_ot" if "labels hidden" in str(config.get("fingering", "")) else "")
+
+
+def _env_for(song, config: dict, intensity: float) -> CantabileEnv:
+    return CantabileEnv(song, checkpoints.task_config(config, intensity), seed=0)
+
+
+class _one_thread:
+    """Policy arithmetic on one thread, so a checkpoint's rollout is bit-for-bit repeatable
+    (summation order in a multi-threaded matmul can differ, and physics amplifies it)."""
+
+    def __enter__(self):
+        import torch
+
+        self.before = torch.get_num_threads()
+        torch.set_num_threads(1)
+
+    def __exit__(self, *exc):
+        import torch
+
+        torch.set_num_threads(self.before)
+
+
+def evaluate_one(song, checkpoint: Path, intensity: float = 1.0, taus: Optional[Sequence[float]] = None) -> Dict:
+    with _one_thread():
+        return _evaluate_one(song, checkpoint, intensity, taus)
+
+
+def _evaluate_one(song, checkpoint: Path, intensity: float, taus: Optional[Sequence[float]]) -> Dict:
+    try:
+        ckpt = checkpoints.load_checkpoint(checkpoint)
+        env = _env_for(song, ckpt.config, intensity)
+        policy = checkpoints.load_policy(checkpoint, env)
+    except checkpoints.CheckpointError as error:
+        raise EvalError(str(error)) from None
+    result = rollout.rollout(env, policy, seed=0)
+    row = {"checkpoint": str(checkpoint), "method": method_label(ckpt.config), "train_steps": ckpt.config["steps"],
+           "seed": ckpt.config["seed"], **result.metrics()}  # metrics' "steps" is the episode length
+    if taus:
+        ref = metrics.onsets_of(metrics.notes_of(result.reference_midi()))
+        perf = metrics.onsets_of(metrics.notes_of(result.performance_midi()))
+        for tau in taus:
+            row[f"velocity_f1@{tau:g}"] = metrics.onset_metrics(ref, perf, tau)["velocity_f1"]
+    return row
+
+
+def evaluate(song, checkpoint_dirs: Sequence[Path], taus=None, intensity: float = 1.0) -> List[Dict]:
+    rows = [evaluate_one(song, Path(c), intensity, taus) for c in checkpoint_dirs]
+    baseline = next((r for r in rows if r["method"] == "robopianist"), None)
+    for row in rows:
+        row["relative"] = {}
+        if baseline is None:
+            continue
+        for key in metrics.METRIC_KEYS:
+            a, b = row[key], baseline[key]
+            row["relative"][key] = None if a is None or b in (None, 0) else (a - b) / abs(b)
+    return rows
+
+
+def _fmt(value, digits=3) -> str:
+    return "  n/a" if value is None else f"{value:.{digits}f}"
+
+
+def format_table(rows: List[Dict], taus=None) -> str:
+    head = f"{'method':<16}{'trained':>10}{'NoteF1':>9}{'OnsetF1':>9}{'VelMAE':>9}{'VelF1':>9}{'Mel-L2':>9}{'LoudCorr':>10}"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(
+            f"{r['method']:<16}{r['train_steps']:>10}{_fmt(r['note_f1']):>9}{_fmt(r['onset_f1']):>9}{_fmt(r['velocity_mae'], 2):>9}"
+            f"{_fmt(r['velocity_f1']):>9}{_fmt(r['mel_l2'], 1):>9}{_fmt(r['loudness_corr']):>10}"
+        )
+    if any(r["relative"] for r in rows):
+        lines += ["", "relative change vs robopianist (RoboPianist reward):"]
+        for r in rows:
+            rel = r["relative"]
+            lines.append(f"{r['method']:<16}" + "".join(
+                f"{k}={'n/a' if rel.get(k) is None else f'{100 * rel[k]:+.1f}%'}  " for k in metrics.METRIC_KEYS))
+    if taus:
+        lines += ["", f"{'method':<16}" + "".join(f"{'VelF1@' + format(t, 'g'):>11}" for t in taus)]
+        for r in rows:
+            lines.append(f"{r['method']:<16}" + "".join(f"{_fmt(r[f'velocity_f1@{t:g}']):>11}" for t in taus))
+    return "\n".join(lines)
+
+
+def intensity_sweep(song, checkpoint: Path, levels: Sequence[float] = SWEEP) -> Dict:
+    """Achieved intensity (mean realised / mean written velocity over matched onsets) per c."""
+    try:
+        ckpt = checkpoints.load_checkpoint(checkpoint)
+    except checkpoints.CheckpointError as error:
+        raise EvalError(str(error)) from None
+    rows = []
+    with _one_thread():
+        for c in levels:
+            rows.append(_sweep_level(song, checkpoint, ckpt, float(c)))
+    pairs = [(r["commanded"], r["achieved"]) for r in rows if r["achieved"] is not None]
+    slope = float(np.polyfit(*zip(*pairs), 1)[0]) if len(pairs) >= 2 else None
+    return {"checkpoint": str(checkpoint), "song": song.name, "rows": rows, "slope": slope}
+
+
+def _sweep_level(song, checkpoint: Path, ckpt, c: float) -> Dict:
+    """One rollout at commanded intensity c; achieved = mean realised / mean written velocity."""
+    env = _env_for(song, ckpt.config, c)
+    result = rollout.rollout(env, checkpoints.load_policy(checkpoint, env), seed=0)
+    onset_velocity = env.task.targets.onset_velocity
+    ref = metrics.onsets_of(metrics.notes_of(result.reference_midi()))
+    perf = metrics.onsets_of(metrics.notes_of(result.performance_midi()))
+    scores = metrics.onset_metrics(ref, perf)
+    # Match as the metrics do, but pair each realised velocity with the *written* one.
+    written = metrics.match_onsets([(f, k, int(onset_velocity[f, k])) for f, k, _ in ref], perf)
+    achieved = float(np.mean([v for _, v in written]) / np.mean([g for g, _ in written])) if written else None
+    return {"commanded": c, "achieved": achieved, "velocity_f1": scores["velocity_f1"],
+            "matched_onsets": scores["matched_onsets"]}
+
+
+def format_sweep(sweep: Dict) -> str:
+    lines = [f"{'commanded c':>12}{'achieved':>10}{'VelF1':>8}{'matched':>9}"]
+    for r in sweep["rows"]:
+        lines.append(f"{r['commanded']:>12.2f}{_fmt(r['achieved']):>10}{_fmt(r['velocity_f1']):>8}{r['matched_onsets']:>9}")
+    lines.append(f"slope of achieved vs commanded: {_fmt(sweep['slope'])} (1.0 = follows the command exactly)")
+    return "\n".join(lines)

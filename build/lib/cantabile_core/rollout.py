@@ -1,0 +1,116 @@
+"""One deterministic episode: song -> environment -> performance -> audio -> metrics.
+
+The CLI, the trainer's evaluation and the studio all call `rollout`; `write_rollout`
+writes the files the CLI promises (performance/reference MIDI and WAV, metrics.json).
+"""
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+
+from cantabile_core import audio, metrics, performance as perf_io
+from cantabile_core.env import CantabileEnv
+
+Policy = Callable[[np.ndarray], np.ndarray]
+
+
+def zero_policy(env: CantabileEnv) -> Policy:
+    action = np.clip(np.zeros(env.action_dim, dtype=np.float32), env.action_low, env.action_high)
+    return lambda observation: action
+
+
+def random_policy(env: CantabileEnv, seed: int = 0) -> Policy:
+    rng = np.random.default_rng(seed)
+    return lambda observation: rng.uniform(env.action_low, env.action_high).astype(np.float32)
+
+
+@dataclass
+class RolloutResult:
+    env: CantabileEnv
+    steps: int
+    episode_return: float
+    key_states: np.ndarray  # (steps, 88) bool, piano activation after each step
+    reward_terms: Dict[str, float] = field(default_factory=dict)  # summed over the episode
+
+    @property
+    def performance(self):
+        return self.env.task.performance
+
+    @property
+    def targets(self):
+        return self.env.task.targets
+
+    def performance_midi(self):
+        return perf_io.performance_midi(self.performance, self.steps)
+
+    def reference_midi(self):
+        return perf_io.reference_midi(self.targets, self.performance.intensity or [self.env.task.intensity])
+
+    def note_f1(self) -> float:
+        """RoboPianist's key-press F1 from the simulated key states."""
+        return metrics.frame_f1(self.targets.active[: self.steps], self.key_states)
+
+    def metrics(self, tau: float = 8, with_audio: bool = True) -> Dict[str, Optional[float]]:
+        reference, performance = self.reference_midi(), self.performance_midi()
+        ref_onsets = metrics.onsets_of(metrics.notes_of(reference))
+        perf_onsets = metrics.onsets_of(metrics.notes_of(performance))
+        result: Dict[str, Optional[float]] = {"note_f1": self.note_f1()}
+        result.update(metrics.onset_metrics(ref_onsets, perf_onsets, tau))
+        if with_audio:
+            result.update(
+                metrics.audio_metrics(audio.render(reference), audio.render(performance), audio.SAMPLE_RATE)
+            )
+        result["steps"] = self.steps
+        result["episode_return"] = self.episode_return
+        return result
+
+
+def rollout(
+    env: CantabileEnv,
+    policy: Policy,
+    seed: int = 0,
+    intensity: Optional[float] = None,
+    on_step: Optional[Callable[[CantabileEnv, object], None]] = None,
+) -> RolloutResult:
+    """Plays one full episode from the seeded initial state."""
+    observation = env.reset(seed=seed)
+    if intensity is not None:
+        env.set_intensity(intensity)
+        observation = env.observation()
+    key_states: List[np.ndarray] = []
+    total, terms = 0.0, {}
+    while True:
+        result = env.step(policy(observation))
+        key_states.append(env.task.piano.activation.copy())
+        total += result.reward
+        for name, value in result.info.items():
+            terms[name] = terms.get(name, 0.0) + float(value)
+        if on_step is not None:
+            on_step(env, result)
+        observation = result.observation
+        if result.terminated or result.truncated:
+            break
+    return RolloutResult(env, len(key_states), total, np.array(key_states), terms)
+
+
+def write_rollout(result: RolloutResult, out: Path, tau: float = 8) -> Dict[str, Optional[float]]:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    reference, performance = result.reference_midi(), result.performance_midi()
+    perf_io.write_midi(performance, out / "performance.mid")
+    perf_io.write_midi(reference, out / "reference.mid")
+    # Metrics are computed from the files just written, exactly as score-metrics would.
+    reference_file = metrics.load_midi(out / "reference.mid")
+    performance_file = metrics.load_midi(out / "performance.mid", require_notes=False)
+    reference_audio, performance_audio = audio.render(reference_file), audio.render(performance_file)
+    audio.write_wav(performance_audio, out / "performance.wav")
+    audio.write_wav(reference_audio, out / "reference.wav")
+    scores = metrics.score_midi(reference_file, performance_file, tau, reference_audio, performance_audio)
+    scores["note_f1"] = result.note_f1()
+    scores["steps"] = result.steps
+    scores["episode_return"] = result.episode_return
+    perf_io.atomic_write_bytes(out / "metrics.json", (json.dumps(scores, indent=2) + "\n").encode())
+    return scores

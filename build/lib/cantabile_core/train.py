@@ -1,0 +1,728 @@
+"""Training: SAC base policies and finger-only residuals, concurrent and resumable.
+
+One function, `train(TrainConfig)`, serves the CLI, the studio's jobs and the tests.
+
+Methods (compute-matched, see `PROTOCOLS`):
+  robopianist  lambda_vel = lambda_onset = 0 (RoboPianist's reward), same observation
+  e2e          the composite reward (lambda_vel = 0.2, lambda_onset = 0.5)
+  residual     a finger-only residual on a frozen base checkpoint, composite reward
+
+A baseline run (robopianist or e2e) saves a base checkpoint at 8/11 of its steps in
+DIR/base, so the residual methods reuse the baselines' runs.
+
+Throughput: the learner is the bottleneck, so simulation runs in worker processes
+(one per core left over) while the learner updates; the worker may run at most
+`lead` steps ahead of `updates / utd`, which keeps one update per environment step.
+`concurrent=False` is the plain sequential loop (step, then update) for comparison.
+"""
+
+import json
+import math
+import multiprocessing as mp
+import os
+import queue as queue_lib
+import shutil
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+import torch
+
+from cantabile_core import __version__, checkpoints, residual
+from cantabile_core import sac as sac_lib
+from cantabile_core import constants as C
+from cantabile_core.env import CantabileEnv, TaskConfig
+from cantabile_core.performance import atomic_write_bytes
+
+METHODS = ("robopianist", "e2e", "residual")
+PROTOCOLS = {
+    # steps per method: baselines run `baseline`, a residual runs `residual` on the base
+    # saved at `base` (= 8/11 of the baseline run).
+    "paper": {"baseline": 11_000_000, "base": 8_000_000, "residual": 3_000_000},
+    "cpu": {"baseline": 275_000, "base": 200_000, "residual": 75_000},
+}
+BASE_FRACTION = 8 / 11
+LEAD_STEPS = 16  # how far simulation may run ahead of the learner
+
+
+COMPILE_MIN_STEPS = 20_000
+
+
+def _use_compile(config: "TrainConfig", device: torch.device) -> bool:
+    if config.compile != "auto":
+        return config.compile == "on"
+    has_compiler = any(shutil.which(cc) for cc in ("g++", "c++", "clang++"))
+    return device.type == "cpu" and has_compiler and config.steps >= COMPILE_MIN_STEPS
+
+
+class TrainError(ValueError):
+    """Bad training input; the message names the problem and what is valid."""
+
+
+@dataclass
+class TrainConfig:
+    song: str
+    method: str
+    out: Path
+    steps: Optional[int] = None
+    """environment steps; default: the protocol's budget for the method"""
+    protocol: str = "cpu"
+    seed: int = 0
+    intensity_randomization: bool = False
+    base: Optional[Path] = None
+    """base checkpoint for --method residual"""
+    utd: int = 1
+    """updates per environment step"""
+    workers: int = 1
+    """simulation worker processes (concurrent mode)"""
+    concurrent: bool = True
+    eval_every: int = 10_000
+    checkpoint_every: int = 25_000
+    residual_alpha: float = C.RESIDUAL_ALPHA
+    residual_mask: str = "fingers"
+    device: str = "auto"
+    threads: int = 1
+    """torch threads for the learner"""
+    progress: bool = True
+    hide_fingering: bool = False
+    """train as if the song had no fingering labels (then fingering is discovered)"""
+    fingering: str = "auto"
+    """labels | ot | auto (labels when the song has them, else ot)"""
+    compile: str = "auto"
+    """on | off | auto: torch.compile the learner's losses (auto: on a CPU with a C++
+    compiler, for runs of at least COMPILE_MIN_STEPS, where the compile time pays back)"""
+    sac: sac_lib.SACConfig = field(default_factory=sac_lib.SACConfig)
+    learner: sac_lib.LearnerOptions = field(default_factory=sac_lib.LearnerOptions)
+
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)
+        if self.method not in METHODS:
+            raise TrainError(f"unknown method {self.method!r}; valid: {', '.join(METHODS)}")
+        if self.protocol not in PROTOCOLS:
+            raise TrainError(f"unknown protocol {self.protocol!r}; valid: {', '.join(PROTOCOLS)}")
+        if self.method == "residual" and self.base is None:
+            raise TrainError("--method residual needs --base CHECKPOINT (a robopianist or e2e checkpoint)")
+        if self.method != "residual" and self.base is not None:
+            raise TrainError(f"--base is only for --method residual, not {self.method!r}")
+        if self.steps is None:
+            budget = PROTOCOLS[self.protocol]
+            self.steps = budget["residual"] if self.method == "residual" else budget["baseline"]
+        if self.steps <= 0:
+            raise TrainError(f"--steps must be positive, got {self.steps}")
+        if self.utd < 1:
+            raise TrainError(f"--utd must be at least 1, got {self.utd}")
+        if self.workers < 1:
+            raise TrainError(f"--workers must be at least 1, got {self.workers}")
+        if self.compile not in ("auto", "on", "off"):
+            raise TrainError(f"--compile must be auto, on or off, got {self.compile!r}")
+        residual.action_mask([], self.residual_mask)  # validates the name
+
+    def reward_weights(self):
+        if self.method == "robopianist":
+            return 0.0, 0.0
+        return C.LAMBDA_VEL, C.LAMBDA_ONSET
+
+    def task_config(self) -> TaskConfig:
+        lambda_vel, lambda_onset = self.reward_weights()
+        return TaskConfig(
+            lambda_vel=lambda_vel,
+            lambda_onset=lambda_onset,
+            intensity_randomization=self.intensity_randomization,
+            fingering=self.fingering,
+        )
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["out"], d["base"] = str(self.out), (str(self.base) if self.base else None)
+        return d
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def load_song(config: TrainConfig):
+    from cantabile_core import songs
+
+    song = songs.load(config.song)
+    if config.hide_fingering:
+        from robopianist.music import midi_file
+
+        seq = type(song.midi.seq)()
+        seq.CopyFrom(song.midi.seq)
+        for note in seq.notes:
+            note.part = 0
+        song = songs.Song(song.name, midi_file.MidiFile(seq=seq), song.source + " (fingering hidden)")
+    return song
+
+
+# --- Policies as the simulation sees them --------------------------------------------
+
+
+class Acting:
+    """What a simulation worker needs to act: the actor (and a frozen base, for a residual)."""
+
+    def __init__(self, env: CantabileEnv, config: TrainConfig, base_state: Optional[dict]):
+        self.env = env
+        self.residual = config.method == "residual"
+        act_dim = env.action_dim
+        if self.residual:
+            self.base = sac_lib.Actor(env.observation_dim, act_dim, env.action_low, env.action_high, config.sac)
+            self.base.load_state_dict(base_state)
+            self.base.eval()
+            self.actor = sac_lib.Actor(env.observation_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), config.sac, None, act_dim)
+            self.mask = residual.action_mask(env.action_names, config.residual_mask)
+            self.alpha = config.residual_alpha
+        else:
+            self.actor = sac_lib.Actor(env.observation_dim, act_dim, env.action_low, env.action_high, config.sac)
+        self.actor.eval()
+
+    @torch.no_grad()
+    def base_action(self, obs: np.ndarray) -> Optional[np.ndarray]:
+        if not self.residual:
+            return None
+        return self.base.mean_action(torch.as_tensor(obs).unsqueeze(0))[0].numpy()
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, a_base: Optional[np.ndarray], random: bool, rng: np.random.Generator):
+        """Returns (learned action, executed action)."""
+        if self.residual:
+            if random:
+                a_res = rng.uniform(-1.0, 1.0, self.env.action_dim).astype(np.float32)
+            else:
+                o = torch.as_tensor(obs).unsqueeze(0)
+                a_res = self.actor.sample(o, torch.as_tensor(a_base).unsqueeze(0))[0][0].numpy()
+            executed = residual.compose(a_base, a_res, self.mask, self.env.action_low, self.env.action_high, self.alpha)
+            return a_res, executed
+        if random:
+            a = rng.uniform(self.env.action_low, self.env.action_high).astype(np.float32)
+        else:
+            a = self.actor.sample(torch.as_tensor(obs).unsqueeze(0))[0][0].numpy()
+        return a, a
+
+
+def _episode_seed(seed: int, worker: int, episode: int) -> int:
+    return (seed * 1_000_003 + worker * 10_007 + episode) % (2**31)
+
+
+class Simulator:
+    """Steps one environment with the current actor, yielding transitions."""
+
+    def __init__(self, config: TrainConfig, worker: int, base_state: Optional[dict], episode: int = 0):
+        torch.set_num_threads(1)
+        self.config, self.worker = config, worker
+        self.env = CantabileEnv(load_song(config), config.task_config(), seed=config.seed)
+        self.acting = Acting(self.env, config, base_state)
+        self.rng = np.random.default_rng(_episode_seed(config.seed, worker, 10**6 + episode))
+        self.episode = episode
+        self._start_episode()
+
+    def _start_episode(self) -> None:
+        self.obs = self.env.reset(seed=_episode_seed(self.config.seed, self.worker, self.episode))
+        self.a_base = self.acting.base_action(self.obs)
+        self.episode_return, self.episode_length, self.terms = 0.0, 0, {}
+
+    def step(self, random: bool) -> dict:
+        learned, executed = self.acting.act(self.obs, self.a_base, random, self.rng)
+        result = self.env.step(executed)
+        next_base = self.acting.base_action(result.observation)
+        self.episode_return += result.reward
+        self.episode_length += 1
+        for k, v in result.info.items():
+            self.terms[k] = self.terms.get(k, 0.0) + float(v)
+        done = result.terminated or result.truncated
+        transition = {
+            "obs": self.obs, "action": learned, "reward": result.reward,
+            "terminated": result.terminated, "truncated": result.truncated,
+            "next_obs": result.observation if done else None,
+            "extra": self.a_base, "next_extra": next_base if done else None,
+            "worker": self.worker,
+        }
+        if done:
+            transition["episode"] = {
+                "episode_return": self.episode_return, "episode_length": self.episode_length,
+                **{f"reward/{k}": v for k, v in self.terms.items()},
+            }
+            self.episode += 1
+            self._start_episode()
+        else:
+            self.obs, self.a_base = result.observation, next_base
+        return transition
+
+
+def _worker_main(config, worker, base_state, episode, shared, version, lock, allowed, produced, out_queue, stop):
+    """Simulation process: step while credit lasts, pick up new actor weights, ship transitions."""
+    try:
+        sim = Simulator(config, worker, base_state, episode)
+        seen_version = -1
+        chunk: List[dict] = []
+        parent = os.getppid()
+        while not stop.is_set():
+            if os.getppid() != parent:  # the learner died (e.g. kill -9): do not linger
+                return
+            if version.value != seen_version:
+                with lock:
+                    seen_version = version.value
+                    sim.acting.actor.load_state_dict({k: v.clone() for k, v in shared.items()})
+            with produced.get_lock():
+                if produced.value >= allowed.value:
+                    can_step = False
+                else:
+                    produced.value += 1
+                    can_step = True
+            if not can_step:
+                if chunk:
+                    out_queue.put(chunk)
+                    chunk = []
+                time.sleep(0.0005)
+                continue
+            chunk.append(sim.step(random=seen_version < 1))
+            if len(chunk) >= 4 or "episode" in chunk[-1]:
+                out_queue.put(chunk)
+                chunk = []
+    except Exception as error:  # report, do not hang the learner
+        import traceback
+
+        out_queue.put({"error": f"worker {worker}: {error}\n{traceback.format_exc()}"})
+
+
+# --- Persistence ---------------------------------------------------------------------
+
+
+def _swap_in(tmp: Path, final: Path) -> None:
+    """Replaces directory `final` by `tmp` so that a kill leaves one of them whole."""
+    old = final.with_name(final.name + ".old")
+    if old.exists():
+        shutil.rmtree(old)
+    if final.exists():
+        os.replace(final, old)
+    os.replace(tmp, final)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def _exclusive_lock(out: Path):
+    """One trainer per run directory: a second one (an orphan, a double click) fails fast."""
+    import fcntl
+
+    handle = open(out / ".train.lock", "a+")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise TrainError(f"{out} is being trained by another process; wait for it or use another --out") from None
+    return handle
+
+
+def _train_state_dir(out: Path) -> Optional[Path]:
+    for candidate in (out / "train_state", out / "train_state.old"):
+        if (candidate / "state.json").is_file():
+            return candidate
+    return None
+
+
+def _append_log(out: Path, row: dict) -> None:
+    with open(out / checkpoints.METRICS, "a") as f:
+        f.write(json.dumps(row) + "\n")
+        f.flush()
+
+
+def _truncate_log(out: Path, step: int) -> None:
+    rows = [r for r in checkpoints.read_metrics(out) if r.get("step", 0) <= step]
+    atomic_write_bytes(out / checkpoints.METRICS, "".join(json.dumps(r) + "\n" for r in rows).encode())
+
+
+# --- The trainer ---------------------------------------------------------------------
+
+
+class Trainer:
+    def __init__(self, config: TrainConfig):
+        self.config = config
+        self.device = resolve_device(config.device)
+        torch.set_num_threads(config.threads)
+        self.out = config.out
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._lock = _exclusive_lock(self.out)
+        self.song = load_song(config)
+        self.eval_env = CantabileEnv(self.song, config.task_config(), seed=config.seed)
+        env = self.eval_env
+        self.base_state, self.base_config = None, None
+        extra_dim = 0
+        if config.method == "residual":
+            base = checkpoints.load_checkpoint(config.base)
+            checkpoints.check_compatible(base.config, env)
+            if base.config.get("residual"):
+                raise TrainError(f"{config.base} is itself a residual; a base must be a robopianist or e2e checkpoint")
+            self.base_state = {k[len("actor.") :]: v for k, v in base.tensors.items() if k.startswith("actor.")}
+            self.base_config = base.config
+            extra_dim = env.action_dim
+            low, high = -np.ones(env.action_dim), np.ones(env.action_dim)
+        else:
+            low, high = env.action_low, env.action_high
+        layout = env.observation_layout
+        sparse_columns = self._sparse_columns(layout)
+        saved = _train_state_dir(self.out)
+        if saved is not None:  # a resumed run keeps the layout its learner state was saved in
+            previous = json.loads((saved / "state.json").read_text())["config"].get("learner")
+            if previous:  # the parameter layout is kept; whether to compile is decided afresh
+                previous.pop("compile", None)
+                config.learner = sac_lib.LearnerOptions(**previous)
+        config.learner.compile = _use_compile(config, self.device)
+        self.learner = sac_lib.SACLearner(
+            env.observation_dim, env.action_dim, low, high, config.sac, config.learner,
+            sparse_columns, extra_dim, str(self.device), config.seed,
+        )
+        self.buffer = None
+        self.extra_dim = extra_dim
+        self.steps = 0
+        self.episodes = 0
+        self.worker_episodes: Dict[int, int] = {}
+        self.wall_offset = 0.0
+        self.last_losses: Dict[str, float] = {}
+        self.last_return: Optional[float] = None
+        self._prefetch: Optional["_Prefetcher"] = None
+        self.learner_wait_s = 0.0  # time the learner sat idle waiting for simulation
+        self.base_at = int(round(config.steps * BASE_FRACTION)) if config.method != "residual" else None
+        from cantabile_core.replay import ReplayBuffer
+
+        self._replay_cls = ReplayBuffer
+        self._resume()
+        if self.buffer is None:
+            capacity = min(config.sac.replay_capacity, config.steps * 2 + 16)
+            self.buffer = ReplayBuffer(capacity, env.observation_dim, env.action_dim, extra_dim, config.seed)
+
+    @staticmethod
+    def _sparse_columns(layout: Dict[str, int]) -> List[int]:
+        columns, start = [], 0
+        for key, size in layout.items():
+            if key in ("goal", "velocity_goal"):
+                columns += list(range(start, start + size))
+            start += size
+        return columns
+
+    # Checkpoints.
+
+    def checkpoint_config(self, steps: int) -> dict:
+        env, cfg = self.eval_env, self.config
+        lambda_vel, lambda_onset = cfg.reward_weights()
+        config = {
+            "song": self.song.name,
+            "song_source": self.song.source,
+            "method": cfg.method,
+            "steps": steps,
+            "seed": cfg.seed,
+            "protocol": cfg.protocol,
+            "budget_steps": cfg.steps,
+            "intensity_randomization": cfg.intensity_randomization,
+            "fingering": self.eval_env.task.fingering_mode + (" (labels hidden)" if cfg.hide_fingering else ""),
+            "observation": {"dim": env.observation_dim, "layout": env.observation_layout},
+            "action": {
+                "dim": env.action_dim, "names": env.action_names,
+                "low": env.action_low.tolist(), "high": env.action_high.tolist(),
+            },
+            "reward": {"lambda_vel": lambda_vel, "lambda_onset": lambda_onset},
+            "task": {**asdict(cfg.task_config()), "fingering": self.eval_env.task.fingering_mode
+                     if self.eval_env.task.fingering_mode in ("ot", "labels") else cfg.fingering},
+            "sac": cfg.sac.to_dict(),
+            "residual": None,
+            "device": str(self.device),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        }
+        if cfg.method == "residual":
+            config["residual"] = {
+                "alpha": cfg.residual_alpha,
+                "mask_variant": cfg.residual_mask,
+                "mask": residual.action_mask(env.action_names, cfg.residual_mask).tolist(),
+                "base": {
+                    "path": str(cfg.base), "method": self.base_config["method"],
+                    "steps": self.base_config["steps"], "song": self.base_config["song"],
+                },
+            }
+        return config
+
+    def policy_tensors(self) -> Dict[str, torch.Tensor]:
+        tensors = {f"actor.{k}": v for k, v in sac_lib.export_actor_state(self.learner.actor).items()}
+        if self.base_state is not None:
+            tensors.update({f"base.{k}": v for k, v in self.base_state.items()})
+        return tensors
+
+    def save(self, with_train_state: bool = True) -> None:
+        checkpoints.save_checkpoint(self.out, self.checkpoint_config(self.steps), self.policy_tensors())
+        if not with_train_state:
+            return
+        tmp = Path(tempfile.mkdtemp(dir=self.out, prefix=".train_state."))
+        try:
+            self.buffer.save(tmp / "replay")
+            from safetensors.torch import save_file
+
+            save_file({k: v.detach().cpu().contiguous() for k, v in self.learner.state_tensors().items()}, str(tmp / "learner.safetensors"))
+            state = {
+                "steps": self.steps, "episodes": self.episodes, "worker_episodes": self.worker_episodes,
+                "wall_time": self.wall_time(), "torch_rng": torch.get_rng_state().tolist(),
+                "config": self.config.to_dict(),
+            }
+            (tmp / "state.json").write_text(json.dumps(state))
+            _swap_in(tmp, self.out / "train_state")
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+
+    def _resume(self) -> None:
+        state_dir = _train_state_dir(self.out)
+        if state_dir is None:
+            if (self.out / checkpoints.METRICS).exists():
+                (self.out / checkpoints.METRICS).unlink()  # a run that never checkpointed starts over
+            return
+        from safetensors.torch import load_file
+
+        state = json.loads((state_dir / "state.json").read_text())
+        previous = state["config"]
+        for key in ("song", "method", "seed", "intensity_randomization"):
+            if previous[key] != getattr(self.config, key):
+                raise TrainError(
+                    f"{self.out} holds a run with {key}={previous[key]!r}, not {getattr(self.config, key)!r}; "
+                    "use another --out or the same settings to resume"
+                )
+        self.learner.load_state_tensors(load_file(str(state_dir / "learner.safetensors")))
+        self.buffer = self._replay_cls.load(state_dir / "replay")
+        self.buffer._open = {}  # the interrupted episodes restart
+        self.steps, self.episodes = state["steps"], state["episodes"]
+        self.worker_episodes = {int(k): v for k, v in state["worker_episodes"].items()}
+        self.wall_offset = state["wall_time"]
+        torch.set_rng_state(torch.tensor(state["torch_rng"], dtype=torch.uint8))
+        _truncate_log(self.out, self.steps)
+        self.resumed_from = self.steps
+
+    def wall_time(self) -> float:
+        return self.wall_offset + (time.time() - self._t0 if hasattr(self, "_t0") else 0.0)
+
+    # Learning.
+
+    def _batch(self) -> sac_lib.Batch:
+        b = self.buffer.sample(self.config.sac.batch_size)
+        t = lambda x: torch.as_tensor(x, device=self.device)
+        discount = self.config.sac.discount * (1.0 - b["terminal"].astype(np.float32))
+        return sac_lib.Batch(
+            obs=t(b["obs"]), action=t(b["action"]), reward=t(b["reward"]), discount=t(discount),
+            next_obs=t(b["next_obs"]), extra=t(b["extra"]) if self.extra_dim else None,
+            next_extra=t(b["next_extra"]) if self.extra_dim else None,
+        )
+
+    def _learning_started(self) -> bool:
+        return self.steps >= self.config.sac.warmup_steps
+
+    def _owed_updates(self) -> int:
+        if not self._learning_started():
+            return 0
+        return (self.steps - self.config.sac.warmup_steps + 1) * self.config.utd - self.learner.updates
+
+    def _add(self, tr: dict) -> None:
+        self.buffer.add(
+            tr["obs"], tr["action"], tr["reward"], tr["next_obs"], tr["terminated"], tr["truncated"],
+            tr["extra"], tr["next_extra"], tr["worker"],
+        )
+        self.steps += 1
+        if "episode" in tr:
+            self.episodes += 1
+            self.worker_episodes[tr["worker"]] = self.worker_episodes.get(tr["worker"], 0) + 1
+            self.last_return = tr["episode"]["episode_return"]
+            row = {"step": self.steps, "wall_time": round(self.wall_time(), 2), "episode": self.episodes,
+                   **tr["episode"], **self.last_losses, "sps": round(self._sps(), 2)}
+            _append_log(self.out, row)
+
+    def _sps(self) -> float:
+        elapsed = time.time() - self._t0
+        return (self.steps - self._start_steps) / elapsed if elapsed > 0 else 0.0
+
+    def evaluate(self) -> dict:
+        """Deterministic rollout from the fixed initial state; F1s without audio."""
+        from cantabile_core import rollout
+
+        policy = self.deterministic_policy(self.eval_env)
+        result = rollout.rollout(self.eval_env, policy, seed=self.config.seed)
+        m = result.metrics(with_audio=False)
+        return {f"eval/{k}": m[k] for k in ("note_f1", "onset_f1", "velocity_f1", "velocity_mae", "episode_return")}
+
+    def deterministic_policy(self, env: CantabileEnv):
+        return checkpoints.policy_from(self.checkpoint_config(self.steps), self.policy_tensors(), env)
+
+    def _maybe_milestones(self, previous_steps: int) -> None:
+        cfg = self.config
+        if self.base_at is not None and previous_steps < self.base_at <= self.steps:
+            checkpoints.save_checkpoint(self.out / "base", self.checkpoint_config(self.steps), self.policy_tensors())
+            if (self.out / checkpoints.METRICS).exists():
+                shutil.copyfile(self.out / checkpoints.METRICS, self.out / "base" / checkpoints.METRICS)
+        if previous_steps // cfg.eval_every < self.steps // cfg.eval_every and self._learning_started():
+            row = {"step": self.steps, "wall_time": round(self.wall_time(), 2), **self.evaluate()}
+            _append_log(self.out, row)
+        if previous_steps // cfg.checkpoint_every < self.steps // cfg.checkpoint_every:
+            self.save()
+
+    def run(self) -> Path:
+        cfg = self.config
+        self._t0 = time.time()
+        self._start_steps = self.steps
+        bar = None
+        if cfg.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.steps, initial=self.steps, unit="step", dynamic_ncols=True, desc=f"{self.song.name}/{cfg.method}")
+        try:
+            if self.steps < cfg.steps:
+                if cfg.concurrent:
+                    self._run_concurrent(bar)
+                else:
+                    self._run_sequential(bar)
+            final = {"step": self.steps, "wall_time": round(self.wall_time(), 2), **self.evaluate(), "final": True}
+            _append_log(self.out, final)
+            self.save()
+        finally:
+            if bar is not None:
+                bar.close()
+        return self.out
+
+    def _progress(self, bar, n: int) -> None:
+        if bar is None:
+            return
+        bar.update(n)
+        if self.steps % 50 == 0:
+            bar.set_postfix(sps=f"{self._sps():.1f}", ret="-" if self.last_return is None else f"{self.last_return:.1f}")
+
+    def _learn(self) -> None:
+        owed = max(self._owed_updates(), 0)
+        if owed and self.config.concurrent and self._prefetch is None:
+            self._prefetch = _Prefetcher(self._batch)
+        for _ in range(owed):
+            batch = self._prefetch.get() if self._prefetch is not None else self._batch()
+            self.last_losses = self.learner.update(batch)
+
+    def _run_sequential(self, bar) -> None:
+        sim = Simulator(self.config, 0, self.base_state, self.worker_episodes.get(0, 0))
+        while self.steps < self.config.steps:
+            sim.acting.actor.load_state_dict(sac_lib.export_actor_state(self.learner.actor))
+            previous = self.steps
+            self._add(sim.step(random=not self._learning_started()))
+            self._learn()
+            self._maybe_milestones(previous)
+            self._progress(bar, 1)
+
+    def _run_concurrent(self, bar) -> None:
+        cfg = self.config
+        ctx = mp.get_context("spawn")
+        shared = {k: v.clone().share_memory_() for k, v in sac_lib.export_actor_state(self.learner.actor).items()}
+        version, lock = ctx.Value("q", 1 if self._learning_started() else 0), ctx.Lock()
+        allowed, produced = ctx.Value("q", 0), ctx.Value("q", self.steps)
+        out_queue, stop = ctx.Queue(), ctx.Event()
+        allowed.value = self._allowance()
+        procs = [
+            ctx.Process(
+                target=_worker_main,
+                args=(cfg, w, self.base_state, self.worker_episodes.get(w, 0), shared, version, lock, allowed, produced, out_queue, stop),
+                daemon=True,
+            )
+            for w in range(cfg.workers)
+        ]
+        for p in procs:
+            p.start()
+        updates_since_sync = 0
+        try:
+            while self.steps < cfg.steps:
+                waited = time.perf_counter()
+                try:
+                    chunk = out_queue.get(timeout=120)
+                except queue_lib.Empty:
+                    dead = [p.exitcode for p in procs if not p.is_alive()]
+                    raise RuntimeError(f"simulation workers stopped responding (exit codes {dead})")
+                if self._learning_started():
+                    self.learner_wait_s += time.perf_counter() - waited
+                if isinstance(chunk, dict):
+                    raise RuntimeError(chunk["error"])
+                for tr in chunk:
+                    if self.steps >= cfg.steps:
+                        break
+                    previous = self.steps
+                    self._add(tr)
+                    before = self.learner.updates
+                    self._learn()
+                    updates_since_sync += self.learner.updates - before
+                    if updates_since_sync >= 25 or (version.value == 0 and self._learning_started()):
+                        with lock:
+                            for k, v in sac_lib.export_actor_state(self.learner.actor).items():
+                                shared[k].copy_(v)
+                            version.value += 1
+                        updates_since_sync = 0
+                    self._maybe_milestones(previous)
+                    self._progress(bar, 1)
+                    allowed.value = self._allowance()
+        finally:
+            if self._prefetch is not None:
+                self._prefetch.close()
+                self._prefetch = None
+            stop.set()
+            for p in procs:
+                p.join(timeout=10)
+                if p.is_alive():
+                    p.terminate()
+
+    def _allowance(self) -> int:
+        """Environment steps the workers may have taken so far."""
+        warmup = self.config.sac.warmup_steps
+        if self.steps < warmup:
+            return warmup + LEAD_STEPS
+        return max(self.steps, warmup + self.learner.updates // self.config.utd) + LEAD_STEPS
+
+
+class _Prefetcher:
+    """Samples the next batches on a background thread while the learner updates.
+
+    Gathering 2 x 256 random rows of the float16 replay and widening them to float32 takes
+    about 4 ms at a few hundred thousand transitions; the update's kernels release the GIL,
+    so on the core the simulation leaves mostly idle the gather overlaps the update. A batch
+    is at most `depth` updates older than the buffer's newest transitions.
+    """
+
+    def __init__(self, sample, depth: int = 2):
+        self._sample = sample
+        self._queue: "queue_lib.Queue" = queue_lib.Queue(maxsize=depth)
+        self._stop = threading.Event()
+        self._error: Optional[BaseException] = None
+        self._thread = threading.Thread(target=self._run, name="batch-prefetch", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                batch = self._sample()
+                while not self._stop.is_set():
+                    try:
+                        self._queue.put(batch, timeout=0.1)
+                        break
+                    except queue_lib.Full:
+                        continue
+        except BaseException as error:  # handed to the learner, which raises it
+            self._error = error
+
+    def get(self) -> sac_lib.Batch:
+        while True:
+            try:
+                return self._queue.get(timeout=0.5)
+            except queue_lib.Empty:
+                if self._error is not None:
+                    raise RuntimeError(f"batch sampling failed: {self._error!r}") from self._error
+                if not self._thread.is_alive():
+                    raise RuntimeError("the batch sampling thread stopped")
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+
+def train(config: TrainConfig) -> Path:
+    """Trains (or resumes) a run; returns its checkpoint directory."""
+    return Trainer(config).run()

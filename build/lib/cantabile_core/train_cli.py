@@ -1,0 +1,104 @@
+"""`cantabile train`, `cantabile eval` and `cantabile intensity-sweep`."""
+
+import argparse
+import json
+from pathlib import Path
+
+from cantabile_core import constants as C
+
+
+def add_commands(sub) -> None:
+    from cantabile_core import cli, train
+
+    p = sub.add_parser("train", help="train a policy (resumes DIR if it holds an unfinished run)")
+    p.add_argument("--song", required=True)
+    p.add_argument("--method", required=True, choices=train.METHODS)
+    p.add_argument("--base", type=Path, default=None, help="base checkpoint (for --method residual)")
+    p.add_argument("--steps", type=int, default=None, help="environment steps (default: the protocol's)")
+    p.add_argument("--protocol", choices=tuple(train.PROTOCOLS), default="cpu")
+    p.add_argument("--intensity-randomization", action="store_true", help="draw c ~ U[0.5, 1.5] per episode")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--utd", type=int, default=1, help="updates per environment step")
+    p.add_argument("--workers", type=int, default=1, help="simulation worker processes")
+    p.add_argument("--sequential", action="store_true", help="plain loop: no simulation worker")
+    p.add_argument("--eval-every", type=int, default=10_000)
+    p.add_argument("--checkpoint-every", type=int, default=25_000)
+    p.add_argument("--warmup", type=int, default=None, help="random-action steps before learning (default 5000)")
+    p.add_argument("--residual-mask", default="fingers", help="fingers | fingers+wrist | fingers+wrist+forearm")
+    p.add_argument("--alpha", type=float, default=C.RESIDUAL_ALPHA, help="residual scale")
+    p.add_argument("--hide-fingering", action="store_true", help="train as if the song had no fingering")
+    p.add_argument("--fingering", choices=("auto", "labels", "ot"), default="auto",
+                   help="the score's labels, or discovered by optimal transport (default: labels if the song has them)")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--compile", choices=("auto", "on", "off"), default="auto",
+                   help="torch.compile the learner (auto: on CPU for runs of 20k steps or more)")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate checkpoints on a song: the main comparison table")
+    p.add_argument("--song", required=True)
+    p.add_argument("--checkpoints", type=Path, nargs="+", required=True)
+    p.add_argument("--tau", type=cli._positive, nargs="+", default=None, help="add the tolerance table")
+    p.add_argument("--intensity", type=cli._positive, default=C.INTENSITY_DEFAULT)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("intensity-sweep", help="commanded vs achieved intensity, c from 0.5 to 1.5")
+    p.add_argument("--song", required=True)
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_intensity_sweep)
+
+
+def cmd_train(args) -> int:
+    from cantabile_core import cli, sac, train
+
+    song = cli._load_song(args.song)  # validates the name before any work starts
+    sac_config = sac.SACConfig() if args.warmup is None else sac.SACConfig(warmup_steps=args.warmup)
+    try:
+        config = train.TrainConfig(
+            song=args.song, method=args.method, out=args.out, steps=args.steps, protocol=args.protocol,
+            seed=args.seed, intensity_randomization=args.intensity_randomization, base=args.base, utd=args.utd,
+            workers=args.workers, concurrent=not args.sequential, eval_every=args.eval_every,
+            checkpoint_every=args.checkpoint_every, residual_alpha=args.alpha, residual_mask=args.residual_mask,
+            device=args.device, progress=not args.no_progress, hide_fingering=args.hide_fingering,
+            fingering=args.fingering, compile=args.compile, sac=sac_config,
+        )
+        if (not song.has_fingering or args.hide_fingering) and args.fingering != "labels":
+            print(f"note: training {song.name} without fingering labels: fingering is discovered (--fingering ot)")
+        out = train.train(config)
+    except (train.TrainError, ValueError) as error:
+        raise cli.UsageError(str(error)) from None
+    print(f"checkpoint: {out}")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from cantabile_core import cli, evaluation
+
+    song = cli._load_song(args.song)
+    try:
+        rows = evaluation.evaluate(song, args.checkpoints, taus=args.tau, intensity=args.intensity)
+    except evaluation.EvalError as error:
+        raise cli.UsageError(str(error)) from None
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        print(evaluation.format_table(rows, args.tau))
+    return 0
+
+
+def cmd_intensity_sweep(args) -> int:
+    from cantabile_core import cli, evaluation
+
+    song = cli._load_song(args.song)
+    try:
+        sweep = evaluation.intensity_sweep(song, args.checkpoint)
+    except evaluation.EvalError as error:
+        raise cli.UsageError(str(error)) from None
+    if args.json:
+        print(json.dumps(sweep, indent=2))
+    else:
+        print(evaluation.format_sweep(sweep))
+    return 0

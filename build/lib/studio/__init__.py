@@ -1,0 +1,1 @@
+"""Cantabile Studio: watch, hear and steer a performance in the browser."""

@@ -1,0 +1,264 @@
+"""Training jobs started from the studio: separate processes, queued, persistent.
+
+Each job is a directory under DATA/jobs/<id>/ holding job.json (its record, replaced
+atomically), train.log (the trainer's output) and run/ (the checkpoint directory that
+`cantabile train` writes and resumes). At most `max_running` jobs run at once; the rest
+wait in a queue. Records survive a studio restart: a job whose process is gone when the
+studio comes back is marked failed with the tail of its log, and its checkpoints stay
+loadable.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Dict, List, Optional
+
+from cantabile_core import checkpoints
+from cantabile_core.performance import atomic_write_bytes
+from cantabile_core.train import METHODS
+
+TERMINAL = ("done", "failed", "cancelled")
+MAX_STEPS = 11_000_000
+
+
+class JobError(ValueError):
+    pass
+
+
+def _alive(pid: Optional[int]) -> bool:
+    if not pid:
+        return False
+    try:
+        os.kill(pid, 0)
+    except OSError:
+        return False
+    try:  # a zombie child counts as gone
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except OSError:
+        return True
+
+
+def tail(path: Path, lines: int = 30) -> str:
+    if not path.exists():
+        return ""
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        f.seek(max(f.tell() - 20_000, 0))
+        text = f.read().decode(errors="replace")
+    return "\n".join(text.splitlines()[-lines:])
+
+
+class JobManager:
+    def __init__(self, jobs_dir: Path, max_running: int = 1, poll_s: float = 0.5):
+        self.dir = Path(jobs_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.max_running = max_running
+        self.poll_s = poll_s
+        self.lock = threading.RLock()
+        self._procs: Dict[str, subprocess.Popen] = {}
+        self._recover()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="cantabile-jobs", daemon=True)
+        self._thread.start()
+
+    # Records.
+
+    def _path(self, job_id: str) -> Path:
+        return self.dir / job_id / "job.json"
+
+    def _write(self, job: Dict) -> None:
+        atomic_write_bytes(self._path(job["id"]), (json.dumps(job, indent=2) + "\n").encode())
+
+    def _read(self, job_id: str) -> Dict:
+        return json.loads(self._path(job_id).read_text())
+
+    def _finished(self, job: Dict) -> bool:
+        """Whether a job's checkpoint reached its budget (how an adopted job's end is judged)."""
+        run = self.dir / job["id"] / "run"
+        try:
+            return checkpoints.load_checkpoint(run).config["steps"] >= job["steps"]
+        except checkpoints.CheckpointError:
+            return False
+
+    def _recover(self) -> None:
+        """Jobs that were running when a previous studio stopped: failed, unless still alive."""
+        for record in self.dir.glob("*/job.json"):
+            try:
+                job = json.loads(record.read_text())
+            except json.JSONDecodeError:
+                continue
+            if job["status"] == "running" and not _alive(job.get("pid")):
+                if self._finished(job):
+                    job.update(status="done", finished=time.time())
+                    self._write(job)
+                    continue
+                job.update(status="failed", finished=time.time(),
+                           error="the studio stopped while this job ran; its last checkpoint is kept",
+                           log_tail=tail(record.parent / "train.log"))
+                self._write(job)
+
+    # API.
+
+    def submit(self, song: str, method: str, steps: int, seed: int = 0, intensity_randomization: bool = False,
+               base: Optional[Path] = None, base_id: Optional[str] = None, song_arg: Optional[str] = None) -> Dict:
+        """Queues a job. `song` is the studio's name for it, `song_arg` what `cantabile train --song` gets."""
+        if method not in METHODS:
+            raise JobError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
+        if not isinstance(steps, int) or not 1 <= steps <= MAX_STEPS:
+            raise JobError(f"steps must be an integer in 1..{MAX_STEPS}, got {steps!r}")
+        if method == "residual" and base is None:
+            raise JobError("a residual job needs a base policy")
+        if method != "residual" and base is not None:
+            raise JobError(f"a base policy is only for residual jobs, not {method!r}")
+        job_id = time.strftime("%Y%m%d-%H%M%S") + "-" + uuid.uuid4().hex[:4]
+        job = {"id": job_id, "song": song, "method": method, "steps": steps, "seed": seed,
+               "intensity_randomization": bool(intensity_randomization), "base": str(base) if base else None,
+               "base_id": base_id, "song_arg": song_arg or song, "status": "queued", "created": time.time(), "pid": None}
+        (self.dir / job_id).mkdir(parents=True)
+        self._write(job)
+        self._schedule()
+        return self.get(job_id)
+
+    def list(self) -> List[Dict]:
+        jobs = []
+        for record in sorted(self.dir.glob("*/job.json"), reverse=True):
+            try:
+                jobs.append(self._summary(json.loads(record.read_text())))
+            except json.JSONDecodeError:
+                continue
+        return jobs
+
+    def get(self, job_id: str) -> Dict:
+        if not self._path(job_id).is_file() or "/" in job_id or job_id.startswith("."):
+            raise JobError(f"no job {job_id!r}")
+        job = self._summary(self._read(job_id))
+        rows = checkpoints.read_metrics(self.dir / job_id / "run")
+        job["curve"] = [
+            {k: r.get(k) for k in ("step", "episode_return", "eval/note_f1", "eval/onset_f1", "eval/velocity_f1")}
+            for r in rows
+        ]
+        job["log_tail"] = tail(self.dir / job_id / "train.log")
+        return job
+
+    def cancel(self, job_id: str) -> Dict:
+        with self.lock:
+            job = self._read(job_id) if self._path(job_id).is_file() else None
+            if job is None:
+                raise JobError(f"no job {job_id!r}")
+            if job["status"] in TERMINAL:
+                raise JobError(f"job {job_id} already {job['status']}")
+            proc = self._procs.pop(job_id, None)
+            if proc is not None:
+                try:
+                    os.killpg(proc.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait()
+            elif job["status"] == "running" and _alive(job.get("pid")):  # adopted from an earlier studio
+                try:
+                    os.killpg(job["pid"], signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+                deadline = time.time() + 10
+                while _alive(job["pid"]) and time.time() < deadline:
+                    time.sleep(0.1)
+                if _alive(job["pid"]):
+                    os.killpg(job["pid"], signal.SIGKILL)
+            job.update(status="cancelled", finished=time.time(), log_tail=tail(self.dir / job_id / "train.log"))
+            self._write(job)
+        self._schedule()
+        return self.get(job_id)
+
+    def run_dir(self, job_id: str) -> Path:
+        return self.dir / job_id / "run"
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    # Scheduling.
+
+    def _summary(self, job: Dict) -> Dict:
+        rows = checkpoints.read_metrics(self.dir / job["id"] / "run")
+        episodes = [r for r in rows if "episode_return" in r]
+        last = rows[-1] if rows else {}
+        job = dict(job)
+        job["progress_steps"] = last.get("step", 0)
+        job["sps"] = episodes[-1].get("sps") if episodes else None
+        job["last_return"] = episodes[-1]["episode_return"] if episodes else None
+        job["has_checkpoint"] = checkpoints.is_checkpoint(self.dir / job["id"] / "run")
+        return job
+
+    def _command(self, job: Dict) -> List[str]:
+        cmd = [sys.executable, "-m", "cantabile_core.cli", "train", "--song", job["song_arg"], "--method", job["method"],
+               "--steps", str(job["steps"]), "--seed", str(job["seed"]), "--no-progress",
+               "--eval-every", str(max(min(10_000, job["steps"] // 4), 1)),
+               "--checkpoint-every", str(max(min(25_000, job["steps"] // 2), 1)),
+               "--out", str(self.dir / job["id"] / "run")]
+        if job["steps"] < 20_000:
+            cmd += ["--warmup", str(max(job["steps"] // 5, 1))]  # short jobs learn within their budget
+        if job["intensity_randomization"]:
+            cmd.append("--intensity-randomization")
+        if job["base"]:
+            cmd += ["--base", job["base"]]
+        return cmd
+
+    def _schedule(self) -> None:
+        with self.lock:
+            running = [j for j in self._all() if j["status"] == "running"]
+            queued = sorted((j for j in self._all() if j["status"] == "queued"), key=lambda j: j["created"])
+            for job in queued[: max(self.max_running - len(running), 0)]:
+                log = open(self.dir / job["id"] / "train.log", "ab")
+                proc = subprocess.Popen(self._command(job), stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+                log.close()
+                self._procs[job["id"]] = proc
+                job.update(status="running", started=time.time(), pid=proc.pid)
+                self._write(job)
+
+    def _all(self) -> List[Dict]:
+        out = []
+        for record in self.dir.glob("*/job.json"):
+            try:
+                out.append(json.loads(record.read_text()))
+            except json.JSONDecodeError:
+                continue
+        return out
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            with self.lock:
+                for job_id, proc in list(self._procs.items()):
+                    rc = proc.poll()
+                    if rc is None:
+                        continue
+                    self._procs.pop(job_id)
+                    job = self._read(job_id)
+                    if job["status"] == "cancelled":
+                        continue
+                    if rc == 0:
+                        job.update(status="done", finished=time.time(), returncode=rc)
+                    else:
+                        job.update(status="failed", finished=time.time(), returncode=rc,
+                                   error=f"the trainer exited with code {rc}", log_tail=tail(self.dir / job_id / "train.log"))
+                    self._write(job)
+                for job in self._all():  # jobs adopted from an earlier studio, once their process ends
+                    if job["status"] == "running" and job["id"] not in self._procs and not _alive(job.get("pid")):
+                        if self._finished(job):
+                            job.update(status="done", finished=time.time())
+                        else:
+                            job.update(status="failed", finished=time.time(), error="the training process disappeared",
+                                       log_tail=tail(self.dir / job["id"] / "train.log"))
+                        self._write(job)
+            self._schedule()
+            self._stop.wait(self.poll_s)

@@ -1,0 +1,340 @@
+"""`cantabile-studio`: the page, its API and the 3D scene, from one command.
+
+    cantabile-studio --song clair_de_lune [--checkpoint DIR] [--host 127.0.0.1] [--port 8080]
+
+A FastAPI app under uvicorn serves the page (web_assets/) and its API on --port; a viser
+server streams the 3D scene on the next free port; the page embeds it. Binds to
+127.0.0.1 unless told otherwise.
+"""
+
+import argparse
+import shutil
+import socket
+import sys
+import threading
+from pathlib import Path
+from typing import Optional
+
+from fastapi import FastAPI, File, HTTPException, Request, UploadFile
+from fastapi.responses import FileResponse, JSONResponse
+from pydantic import BaseModel
+
+from cantabile_core import audio, checkpoints, performance as perf_io, songs
+from cantabile_core.train import METHODS
+
+from studio.jobs import JobError, JobManager
+from studio.library import MAX_UPLOAD_BYTES, Library, LibraryError
+from studio.scene import set_initial_camera
+from studio.session import SPEEDS, LiveSession
+
+import web_assets
+
+WEB_ASSETS = Path(web_assets.__file__).resolve().parent
+ASSET_SUFFIXES = (".html", ".js", ".css")
+DEFAULT_DATA_DIR = Path.home() / ".cantabile" / "studio"
+
+
+class Studio:
+    """The studio's state: one live session (shared by every tab), the library, the jobs."""
+
+    def __init__(self, song: str, data_dir: Path, checkpoint: Optional[Path] = None, viser_port: Optional[int] = None,
+                 host: str = "127.0.0.1", max_jobs: int = 1, policy_id: Optional[str] = None):
+        import viser
+
+        self.library = Library(data_dir, checkpoint)
+        self.jobs = JobManager(self.library.jobs_dir, max_jobs)
+        self.viser = viser.ViserServer(host=host, port=viser_port or free_port(host), verbose=False)
+        self.viser.gui.configure_theme(show_logo=False, show_share_button=False)
+        self.viser.gui.main_panel.minimize()  # the page has its own controls; keep the scene clear
+        set_initial_camera(self.viser)
+        self.lock = threading.RLock()
+        self.render_lock = threading.Lock()
+        self.session: Optional[LiveSession] = None
+        self.renders = {}
+        song_obj = self.library.load_song(song)
+        policy = self.library.policy(song, policy_id) if policy_id else self.library.default_policy(song)
+        self._start(song_obj, policy, 1.0)
+
+    def _start(self, song, policy, intensity: float) -> None:
+        with self.lock:
+            speed = self.session.speed if self.session else 1.0
+            if self.session is not None:
+                self.session.close()
+            self.viser.scene.reset()
+            self.session = LiveSession(song, policy, self.viser, intensity, speed)
+
+    def switch(self, song_name: Optional[str] = None, policy_id: Optional[str] = None) -> None:
+        """Validates first, so a bad request leaves the running performance untouched."""
+        name = song_name or self.session.song.name
+        song = self.library.load_song(name) if song_name else self.session.song
+        if policy_id is None:
+            policy = self.library.default_policy(name) if song_name else self.session.policy_entry
+        else:
+            policy = self.library.policy(name, policy_id)
+        if policy.path is not None:
+            from cantabile_core.env import CantabileEnv, TaskConfig
+
+            checkpoints.check_compatible(checkpoints.load_checkpoint(policy.path).config, CantabileEnv(song, TaskConfig()))
+        self._start(song, policy, self.session.intensity)
+
+    def render(self, reuse: bool = True) -> dict:
+        """Renders the current performance and its reference to files under the data dir.
+
+        With `reuse`, the last render is served while the performance has not moved on.
+        Renders are numbered and written whole before they are published, so a page that
+        is playing one keeps it (and can seek in it) while a newer one is made.
+        """
+        with self.render_lock:
+            s = self.session
+            key = (s.generation, len(s.key_states), s.song.name, s.policy_entry.id)
+            if reuse and self.renders.get("key") == key:
+                return self.renders
+            files = s.performance_files()
+            number = self.renders.get("number", 0) + 1
+            directory = self.library.data_dir / "renders" / str(number)
+            perf_io.write_midi(files["performance_midi"], directory / "performance.mid")
+            perf_io.write_midi(files["reference_midi"], directory / "reference.mid")
+            audio.write_wav(audio.render(files["performance_midi"]), directory / "performance.wav")
+            audio.write_wav(audio.render(files["reference_midi"]), directory / "reference.wav")
+            old = self.library.data_dir / "renders" / str(number - 2)
+            if old.is_dir():
+                shutil.rmtree(old, ignore_errors=True)
+            played = sorted(set(s.env.task.performance.intensity)) or [s.intensity]
+            self.renders = {"key": key, "number": number, "dir": directory, "steps": files["steps"],
+                            "intensity": f"c{played[0]:.2f}" + (f"-{played[-1]:.2f}" if len(played) > 1 else "")}
+            return self.renders
+
+    def export_name(self, suffix: str) -> str:
+        """song_policy_cINTENSITY (the c actually played; a range if it changed)."""
+        s, r = self.session, self.renders
+        safe = lambda text: "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in text)
+        return f"{safe(s.song.name)}_{safe(s.policy_entry.id)}_{r['intensity']}.{suffix}"
+
+    def close(self) -> None:
+        if self.session is not None:
+            self.session.close()
+        self.jobs.close()
+        self.viser.stop()
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+class IntensityBody(BaseModel):
+    c: float
+
+
+class ControlBody(BaseModel):
+    action: str
+    speed: Optional[float] = None
+
+
+class SelectBody(BaseModel):
+    song: Optional[str] = None
+    policy: Optional[str] = None
+
+
+class JobBody(BaseModel):
+    method: str
+    steps: int
+    seed: int = 0
+    intensity_randomization: bool = False
+    base: Optional[str] = None  # a policy id of the current song
+
+
+def create_app(studio: Studio) -> FastAPI:
+    app = FastAPI(title="Cantabile Studio")
+
+    def bad(error: Exception, code: int = 400):
+        raise HTTPException(status_code=code, detail=str(error))
+
+    @app.exception_handler(HTTPException)
+    async def _http_error(request: Request, exc: HTTPException):
+        return JSONResponse({"error": exc.detail}, status_code=exc.status_code)
+
+    @app.get("/")
+    def index():
+        return FileResponse(WEB_ASSETS / "index.html")
+
+    @app.get("/assets/{name}")
+    def asset(name: str):
+        allowed = {p.name: p for p in WEB_ASSETS.iterdir() if p.is_file() and p.suffix in ASSET_SUFFIXES}
+        if name not in allowed:
+            bad(f"no asset {name!r}", 404)
+        return FileResponse(allowed[name])
+
+    @app.get("/api/state")
+    def state():
+        s = studio.session
+        return {**s.state(), "totals": s.totals(), "viser_port": studio.viser.get_port(), "speeds": SPEEDS,
+                "methods": METHODS, "songs": studio.library.song_names(),
+                "policies": studio.library.as_dicts(s.song.name)}
+
+    @app.get("/api/roll")
+    def roll(since: int = 0, generation: int = -1):
+        s = studio.session
+        if generation != s.generation:
+            since = 0
+        return {"generation": s.generation, "step": s.step, "steps": s.env.steps_per_episode, "intensity": s.intensity,
+                "notes": s.score_notes(), "onsets": s.onsets_since(max(since, 0)), "since": max(since, 0)}
+
+    @app.post("/api/intensity")
+    def intensity(body: IntensityBody):
+        try:
+            studio.session.set_intensity(body.c)
+        except ValueError as error:
+            bad(error, 422)
+        return {"intensity": body.c, "applies_at_step": studio.session.step}
+
+    @app.post("/api/control")
+    def control(body: ControlBody):
+        s = studio.session
+        if body.action == "play":
+            s.set_playing(True)
+        elif body.action == "pause":
+            s.set_playing(False)
+        elif body.action == "restart":
+            s.restart()
+        elif body.action == "speed":
+            try:
+                s.set_speed(float(body.speed))
+            except (TypeError, ValueError) as error:
+                bad(f"speed must be one of {SPEEDS}: {error}", 422)
+        else:
+            bad(f"unknown action {body.action!r}; valid: play, pause, restart, speed", 422)
+        return s.state()
+
+    @app.post("/api/select")
+    def select(body: SelectBody):
+        try:
+            studio.switch(body.song, body.policy)
+        except (LibraryError, checkpoints.CheckpointError, songs.SongError) as error:
+            bad(error, 404 if isinstance(error, LibraryError) else 400)
+        return studio.session.state()
+
+    @app.post("/api/render")
+    def render():
+        r = studio.render(reuse=False)
+        return {"steps": r["steps"], "render": r["number"]}
+
+    @app.get("/api/audio/{which}")
+    def audio_file(which: str, render: Optional[int] = None):
+        """A render's audio (the latest, or ?render=N while it is kept); seekable (Range)."""
+        if which not in ("performance.wav", "reference.wav"):
+            bad(f"no audio {which!r}; valid: performance.wav, reference.wav", 404)
+        r = studio.renders if studio.renders else studio.render()
+        directory = r["dir"] if render is None else studio.library.data_dir / "renders" / str(int(render))
+        if not (directory / which).is_file():
+            bad(f"render {render} is no longer kept; render again", 404)
+        return FileResponse(directory / which, media_type="audio/wav")
+
+    @app.get("/api/export/{kind}")
+    def export(kind: str):
+        files = {"midi": ("performance.mid", "audio/midi", "mid"), "wav": ("performance.wav", "audio/wav", "wav")}
+        if kind not in files:
+            bad(f"no export {kind!r}; valid: midi, wav", 404)
+        key, media, suffix = files[kind]
+        r = studio.render()  # the performance as it stands (reused if it has not moved on)
+        return FileResponse(r["dir"] / key, media_type=media, filename=studio.export_name(suffix))
+
+    @app.post("/api/upload")
+    async def upload(file: UploadFile = File(...)):
+        data = await file.read(MAX_UPLOAD_BYTES + 1)
+        try:
+            name = studio.library.store_upload(file.filename or "upload.mid", data)
+        except LibraryError as error:
+            bad(error, 413 if "limit" in str(error) else 400)
+        return {"song": name, "info": studio.library.load_song(name).info().to_dict()}
+
+    @app.get("/api/jobs")
+    def jobs():
+        return {"jobs": studio.jobs.list(), "max_running": studio.jobs.max_running}
+
+    @app.get("/api/jobs/{job_id}")
+    def job(job_id: str):
+        try:
+            return studio.jobs.get(job_id)
+        except JobError as error:
+            bad(error, 404)
+
+    @app.post("/api/jobs")
+    def submit(body: JobBody):
+        song = studio.session.song.name
+        try:
+            base = studio.library.policy(song, body.base).path if body.base else None
+            if body.base and base is None:
+                raise JobError("the base must be a trained policy")
+            return studio.jobs.submit(song, body.method, body.steps, body.seed, body.intensity_randomization, base,
+                                      body.base, song_arg=studio.library.train_argument(song))
+        except (JobError, LibraryError) as error:
+            bad(error, 422)
+
+    @app.post("/api/jobs/{job_id}/cancel")
+    def cancel(job_id: str):
+        try:
+            return studio.jobs.cancel(job_id)
+        except JobError as error:
+            bad(error, 409 if "already" in str(error) else 404)
+
+    return app
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="cantabile-studio", description="Watch, hear and steer a robot piano performance.")
+    p.add_argument("--song", default="clair_de_lune", help="a bundled song name (see `cantabile songs`)")
+    p.add_argument("--checkpoint", type=Path, default=None, help="a checkpoint directory to play")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--viser-port", type=int, default=None, help="port of the 3D scene (default: a free one)")
+    p.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, help="uploads and training jobs")
+    p.add_argument("--max-jobs", type=int, default=1, help="training jobs that may run at once")
+    return p
+
+
+def main(argv=None) -> int:
+    import uvicorn
+
+    args = build_parser().parse_args(argv)
+    library = Library(args.data_dir, args.checkpoint)
+    try:
+        library.load_song(args.song)
+    except LibraryError as error:
+        print(f"cantabile-studio: error: {error}", file=sys.stderr)
+        return 2
+    if args.checkpoint is not None:
+        try:
+            config = checkpoints.load_checkpoint(args.checkpoint).config
+        except checkpoints.CheckpointError as error:
+            print(f"cantabile-studio: error: {error}", file=sys.stderr)
+            return 2
+        if config["song"] != Library.checkpoint_song_name(args.song):
+            print(f"cantabile-studio: error: {args.checkpoint} was trained on {config['song']!r}, not {args.song!r}", file=sys.stderr)
+            return 2
+    studio = Studio(args.song, args.data_dir, args.checkpoint, args.viser_port, args.host, args.max_jobs,
+                    "cli" if args.checkpoint else None)
+    if studio.session.policy_entry.id == "none":
+        print(f"note: no trained policy for {args.song} yet: the hands rest; start a training job from the page")
+    # Bind before announcing the URL, so whoever waits for it can connect at once.
+    sock = socket.socket(socket.AF_INET6 if ":" in args.host else socket.AF_INET)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((args.host, args.port))
+    except OSError as error:
+        studio.close()
+        print(f"cantabile-studio: error: cannot listen on {args.host}:{args.port}: {error}", file=sys.stderr)
+        return 2
+    sock.listen(128)
+    server = uvicorn.Server(uvicorn.Config(create_app(studio), log_level="warning"))
+    print(f"Cantabile Studio: open http://{args.host}:{args.port}/", flush=True)
+    try:
+        server.run(sockets=[sock])
+    finally:
+        studio.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

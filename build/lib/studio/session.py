@@ -1,0 +1,243 @@
+"""The live performance: the policy plays the song in the real simulation, in real time.
+
+A background thread steps the environment at the control rate times the playback speed,
+streams poses into the 3D scene, and records what the page shows (realised onsets with
+their targets, the commanded intensity at every step, key states for Note F1). The
+intensity command set from the page is applied at the next control step: in the
+look-ahead the policy sees and in the targets the piano roll and the metrics use.
+"""
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+
+from cantabile_core import audio, checkpoints, metrics, performance as perf_io, rollout
+from cantabile_core import constants as C
+from cantabile_core.env import CantabileEnv, TaskConfig
+from cantabile_core.rewards import command_velocity
+
+from studio.library import NO_POLICY, PolicyEntry
+from studio.scene import PianoScene, classify
+
+SPEEDS = (0.25, 0.5, 1.0, 1.5, 2.0, 4.0)
+MAX_SPEED = 0.0  # 0 = as fast as the machine allows (benchmarks)
+
+
+@dataclass
+class Onset:
+    step: int
+    key: int
+    velocity: int
+    target: Optional[int]
+    kind: str
+
+
+@dataclass
+class Timing:
+    """Measured by the loop: for the real-time factor and the slider-latency benchmark."""
+
+    steps: int = 0
+    busy_s: float = 0.0
+    started: float = field(default_factory=time.perf_counter)
+    intensity_applied: List[Dict] = field(default_factory=list)
+
+
+class LiveSession:
+    def __init__(self, song, policy: PolicyEntry, viser_server, intensity: float = 1.0, speed: float = 1.0):
+        self.song = song
+        self.policy_entry = policy
+        config = TaskConfig(intensity=intensity)
+        if policy.path is not None:
+            config = checkpoints.task_config(checkpoints.load_checkpoint(policy.path).config, intensity)
+        self.env = CantabileEnv(song, config, seed=0)
+        self.policy: Callable = checkpoints.load_policy(policy.path, self.env) if policy.path else rollout.zero_policy(self.env)
+        self.lock = threading.RLock()
+        self.env.reset(seed=0)  # dm_control builds the final Physics on the first reset
+        self.scene = PianoScene(viser_server, self.env.physics, self.env.task.piano) if viser_server is not None else None
+        self.speed = speed
+        self.playing = True
+        self.finished = False
+        self.generation = 0  # bumps on restart, so the page can drop stale marks
+        self.timing = Timing()
+        self._pending_intensity: Optional[float] = None
+        self._requested_at: Optional[float] = None
+        self._stop = threading.Event()
+        self._on_finish: List[Callable[["LiveSession"], None]] = []
+        self._reset_state()
+        self._thread = threading.Thread(target=self._loop, name="cantabile-performance", daemon=True)
+        self._thread.start()
+
+    # Control (called from API threads).
+
+    def _reset_state(self) -> None:
+        with self.lock:
+            self.obs = self.env.reset(seed=0)
+            if self._pending_intensity is not None:
+                self.env.set_intensity(self._pending_intensity)
+                self.obs = self.env.observation()
+                self._pending_intensity = None
+            self.onsets: List[Onset] = []
+            self.key_states: List[np.ndarray] = []
+            self.finished = False
+            self.generation += 1
+            if self.scene is not None:
+                self.scene.update(np.zeros(C.NUM_KEYS, dtype=bool), self.env.physics)
+
+    def restart(self) -> None:
+        self._reset_state()
+        self.playing = True
+
+    def set_playing(self, playing: bool) -> None:
+        self.playing = playing
+
+    def set_speed(self, speed: float) -> None:
+        if speed != MAX_SPEED and speed not in SPEEDS:
+            raise ValueError(f"speed {speed} is not one of {SPEEDS}")
+        self.speed = speed
+
+    def set_intensity(self, c: float) -> None:
+        """Queues c for the next control step."""
+        c = float(c)
+        if not (C.INTENSITY_MIN <= c <= C.INTENSITY_MAX):
+            raise ValueError(f"intensity must be within [{C.INTENSITY_MIN}, {C.INTENSITY_MAX}], got {c}")
+        with self.lock:
+            self._pending_intensity = c
+            self._requested_at = time.perf_counter()
+            self._requested_step = self.step
+
+    @property
+    def intensity(self) -> float:
+        return self._pending_intensity if self._pending_intensity is not None else self.env.task.intensity
+
+    @property
+    def step(self) -> int:
+        return self.env.task.step_index
+
+    def on_finish(self, callback: Callable[["LiveSession"], None]) -> None:
+        self._on_finish.append(callback)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    # The loop.
+
+    def _loop(self) -> None:
+        import torch
+
+        # One intra-op thread, set here: OpenMP's thread count is per calling thread, so a
+        # setting made on the main thread does not reach this one. With it the performance
+        # is bit-identical to the rollout `cantabile eval` scores at the same c.
+        torch.set_num_threads(1)
+        next_tick = time.perf_counter()
+        while not self._stop.is_set():
+            if not self.playing or self.finished:
+                time.sleep(0.02)
+                next_tick = time.perf_counter()
+                continue
+            begin = time.perf_counter()
+            finished_now = self.advance()
+            self.timing.busy_s += time.perf_counter() - begin
+            if finished_now:
+                for callback in self._on_finish:
+                    threading.Thread(target=callback, args=(self,), daemon=True).start()
+            if self.speed != MAX_SPEED:
+                next_tick += C.CONTROL_TIMESTEP / self.speed
+                delay = next_tick - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                elif delay < -0.5:
+                    next_tick = time.perf_counter()  # fell far behind (e.g. paused): do not race
+
+    def advance(self) -> bool:
+        """One control step. Returns True when this step ended the song."""
+        with self.lock:
+            if self.finished:
+                return False
+            if self._pending_intensity is not None:
+                self.env.set_intensity(self._pending_intensity)
+                self.obs = self.env.observation()
+                self.timing.intensity_applied.append({
+                    "c": self._pending_intensity, "requested_step": self._requested_step, "applied_step": self.step,
+                    "latency_s": time.perf_counter() - self._requested_at,
+                })
+                self._pending_intensity = None
+            result = self.env.step(self.policy(self.obs))
+            self.obs = result.observation
+            t = self.step - 1
+            pressed, targets = self.env.task.step_events
+            for key, velocity in pressed.items():
+                target = targets.get(key)
+                kind = classify(velocity, target)
+                self.onsets.append(Onset(t, key, velocity, target, kind))
+                if self.scene is not None:
+                    self.scene.light(key, kind)
+            activation = self.env.task.piano.activation.copy()
+            self.key_states.append(activation)
+            if self.scene is not None:
+                self.scene.update(activation, self.env.physics)
+            self.timing.steps += 1
+            self.finished = result.terminated or result.truncated
+            return self.finished
+
+    # What the page shows.
+
+    def score_notes(self) -> List[Dict]:
+        """Every score note with its written velocity and its commanded target (c at its step)."""
+        targets = self.env.task.targets
+        history = self.env.task.performance.intensity
+        current = self.intensity
+        notes = []
+        for t, k in zip(*np.nonzero(targets.onset_velocity)):
+            end = t + 1
+            while end < targets.steps and targets.active[end, k] and not targets.onset_velocity[end, k]:
+                end += 1
+            written = int(targets.onset_velocity[t, k])
+            c = history[t] if t < len(history) else current
+            notes.append({"step": int(t), "end": int(end), "key": int(k), "pitch": int(k) + C.MIN_MIDI_PITCH,
+                          "written": written, "target": int(command_velocity([written], c)[0])})
+        return notes
+
+    def totals(self) -> Dict:
+        """Running Note F1, Onset F1, Velocity MAE and Velocity F1 up to the current step."""
+        with self.lock:
+            steps = len(self.key_states)
+            targets = self.env.task.targets
+            ref = [(n["step"], n["key"], n["target"]) for n in self.score_notes() if n["step"] < steps]
+            perf = [(o.step, o.key, o.velocity) for o in self.onsets]
+            scores = metrics.onset_metrics(ref, perf)
+            note_f1 = metrics.frame_f1(targets.active[:steps], np.array(self.key_states)) if steps else None
+        matched = [(o.target, o.velocity) for o in self.onsets if o.target is not None]
+        return {
+            "note_f1": note_f1, "onset_f1": scores["onset_f1"], "velocity_mae": scores["velocity_mae"],
+            "velocity_f1": scores["velocity_f1"], "matched": scores["matched_onsets"],
+            "executed": scores["executed_onsets"], "score_onsets": scores["score_onsets"],
+            "written_loudness": float(np.mean([g for g, _ in matched])) if matched else None,
+            "achieved_loudness": float(np.mean([v for _, v in matched])) if matched else None,
+        }
+
+    def state(self) -> Dict:
+        return {
+            "song": self.song.name, "policy": self.policy_entry.id, "policy_label": self.policy_entry.label,
+            "has_policy": self.policy_entry.id != NO_POLICY.id, "step": self.step,
+            "steps": self.env.steps_per_episode, "playing": self.playing, "finished": self.finished,
+            "speed": self.speed, "intensity": self.intensity, "generation": self.generation,
+            "dt": C.CONTROL_TIMESTEP,
+        }
+
+    def onsets_since(self, index: int) -> List[Dict]:
+        with self.lock:
+            return [o.__dict__ for o in self.onsets[index:]]
+
+    # Performance files.
+
+    def performance_files(self) -> Dict[str, object]:
+        """MIDI and audio of the performance so far and of its reference (commanded targets)."""
+        with self.lock:
+            steps = len(self.key_states)
+            performance = perf_io.performance_midi(self.env.task.performance, steps)
+            reference = perf_io.reference_midi(self.env.task.targets, self.env.task.performance.intensity or [self.intensity])
+        return {"performance_midi": performance, "reference_midi": reference, "steps": steps}
