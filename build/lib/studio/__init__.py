@@ -1,1 +1,0 @@
-"""Cantabile Studio: watch, hear and steer a performance in the browser."""
