@@ -16,7 +16,7 @@ new one, never a mix (a mismatch is detected and reported).
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, Optional
+from typing import Callable, Dict, Optional, Union
 
 import numpy as np
 import torch
@@ -139,9 +139,10 @@ def task_config(config: dict, intensity: float = 1.0):
     return TaskConfig(**task)
 
 
-def load_policy(directory: Path, env) -> Callable[[np.ndarray], np.ndarray]:
-    """A deterministic policy (mean action) for `env` from a checkpoint directory."""
-    ckpt = load_checkpoint(directory)
+def load_policy(source: Union[Path, Checkpoint], env) -> Callable[[np.ndarray], np.ndarray]:
+    """A deterministic policy (mean action) for `env` from a checkpoint directory, or from
+    a checkpoint already loaded (so a caller that read its config does not read it again)."""
+    ckpt = source if isinstance(source, Checkpoint) else load_checkpoint(source)
     check_compatible(ckpt.config, env)
     return policy_from(ckpt.config, ckpt.tensors, env)
 

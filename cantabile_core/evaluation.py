@@ -58,7 +58,7 @@ def _evaluate_one(song, checkpoint: Path, intensity: float, taus: Optional[Seque
     try:
         ckpt = checkpoints.load_checkpoint(checkpoint)
         env = _env_for(song, ckpt.config, intensity)
-        policy = checkpoints.load_policy(checkpoint, env)
+        policy = checkpoints.load_policy(ckpt, env)
     except checkpoints.CheckpointError as error:
         raise EvalError(str(error)) from None
     result = rollout.rollout(env, policy, seed=0)
@@ -119,16 +119,16 @@ def intensity_sweep(song, checkpoint: Path, levels: Sequence[float] = SWEEP) -> 
     rows = []
     with _one_thread():
         for c in levels:
-            rows.append(_sweep_level(song, checkpoint, ckpt, float(c)))
+            rows.append(_sweep_level(song, ckpt, float(c)))
     pairs = [(r["commanded"], r["achieved"]) for r in rows if r["achieved"] is not None]
     slope = float(np.polyfit(*zip(*pairs), 1)[0]) if len(pairs) >= 2 else None
     return {"checkpoint": str(checkpoint), "song": song.name, "rows": rows, "slope": slope}
 
 
-def _sweep_level(song, checkpoint: Path, ckpt, c: float) -> Dict:
+def _sweep_level(song, ckpt, c: float) -> Dict:
     """One rollout at commanded intensity c; achieved = mean realised / mean written velocity."""
     env = _env_for(song, ckpt.config, c)
-    result = rollout.rollout(env, checkpoints.load_policy(checkpoint, env), seed=0)
+    result = rollout.rollout(env, checkpoints.load_policy(ckpt, env), seed=0)
     onset_velocity = env.task.targets.onset_velocity
     ref = metrics.onsets_of(metrics.notes_of(result.reference_midi()))
     perf = metrics.onsets_of(metrics.notes_of(result.performance_midi()))

@@ -25,7 +25,7 @@ import shutil
 import tempfile
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -373,7 +373,7 @@ class Trainer:
             if previous:  # the parameter layout is kept; whether to compile is decided afresh
                 previous.pop("compile", None)
                 config.learner = sac_lib.LearnerOptions(**previous)
-        config.learner.compile = _use_compile(config, self.device)
+        config.learner = replace(config.learner, compile=_use_compile(config, self.device))
         self.learner = sac_lib.SACLearner(
             env.observation_dim, env.action_dim, low, high, config.sac, config.learner,
             sparse_columns, extra_dim, str(self.device), config.seed,

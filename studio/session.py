@@ -49,11 +49,10 @@ class LiveSession:
     def __init__(self, song, policy: PolicyEntry, viser_server, intensity: float = 1.0, speed: float = 1.0):
         self.song = song
         self.policy_entry = policy
-        config = TaskConfig(intensity=intensity)
-        if policy.path is not None:
-            config = checkpoints.task_config(checkpoints.load_checkpoint(policy.path).config, intensity)
+        ckpt = checkpoints.load_checkpoint(policy.path) if policy.path is not None else None
+        config = checkpoints.task_config(ckpt.config, intensity) if ckpt else TaskConfig(intensity=intensity)
         self.env = CantabileEnv(song, config, seed=0)
-        self.policy: Callable = checkpoints.load_policy(policy.path, self.env) if policy.path else rollout.zero_policy(self.env)
+        self.policy: Callable = checkpoints.load_policy(ckpt, self.env) if ckpt else rollout.zero_policy(self.env)
         self.lock = threading.RLock()
         self.env.reset(seed=0)  # dm_control builds the final Physics on the first reset
         self.scene = PianoScene(viser_server, self.env.physics, self.env.task.piano) if viser_server is not None else None
