@@ -22,6 +22,7 @@ import multiprocessing as mp
 import os
 import queue as queue_lib
 import shutil
+import signal
 import tempfile
 import threading
 import time
@@ -82,6 +83,9 @@ class TrainConfig:
     concurrent: bool = True
     eval_every: int = 10_000
     checkpoint_every: int = 25_000
+    save_every_s: float = 600.0
+    """also save the resumable state at least this often (wall clock; 0 disables), so an
+    interruption costs minutes of training rather than up to `checkpoint_every` steps"""
     residual_alpha: float = C.RESIDUAL_ALPHA
     residual_mask: str = "fingers"
     device: str = "auto"
@@ -117,6 +121,8 @@ class TrainConfig:
             raise TrainError(f"--utd must be at least 1, got {self.utd}")
         if self.workers < 1:
             raise TrainError(f"--workers must be at least 1, got {self.workers}")
+        if self.save_every_s < 0:
+            raise TrainError(f"--save-every-minutes must be 0 (off) or positive, got {self.save_every_s / 60:g}")
         if self.compile not in ("auto", "on", "off"):
             raise TrainError(f"--compile must be auto, on or off, got {self.compile!r}")
         residual.action_mask([], self.residual_mask)  # validates the name
@@ -258,6 +264,7 @@ class Simulator:
 
 def _worker_main(config, worker, base_state, episode, shared, version, lock, allowed, produced, out_queue, stop):
     """Simulation process: step while credit lasts, pick up new actor weights, ship transitions."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the learner stops us
     try:
         sim = Simulator(config, worker, base_state, episode)
         seen_version = -1
@@ -469,6 +476,7 @@ class Trainer:
             }
             (tmp / "state.json").write_text(json.dumps(state))
             _swap_in(tmp, self.out / "train_state")
+            self._last_save = time.time()
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
@@ -563,11 +571,29 @@ class Trainer:
             _append_log(self.out, row)
         if previous_steps // cfg.checkpoint_every < self.steps // cfg.checkpoint_every:
             self.save()
+        elif cfg.save_every_s and time.time() - self._last_save >= cfg.save_every_s:
+            self.save()
+
+    def _running(self) -> bool:
+        return self.steps < self.config.steps and self._stop_signal is None
+
+    def _install_stop_handlers(self):
+        """SIGTERM / SIGINT end the run cleanly: the loop stops, the state is saved, and a
+        later `cantabile train` with the same arguments resumes from exactly there."""
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+
+        def request_stop(signum, _frame):
+            self._stop_signal = signal.Signals(signum).name
+
+        return {sig: signal.signal(sig, request_stop) for sig in (signal.SIGTERM, signal.SIGINT)}
 
     def run(self) -> Path:
         cfg = self.config
-        self._t0 = time.time()
+        self._t0 = self._last_save = time.time()
         self._start_steps = self.steps
+        self._stop_signal: Optional[str] = None
+        previous_handlers = self._install_stop_handlers()
         bar = None
         if cfg.progress:
             from tqdm import tqdm
@@ -579,10 +605,17 @@ class Trainer:
                     self._run_concurrent(bar)
                 else:
                     self._run_sequential(bar)
+            if self._stop_signal is not None:
+                self.save()
+                print(f"{self._stop_signal}: stopped at step {self.steps:,} of {cfg.steps:,}; state saved in "
+                      f"{self.out}; the same command resumes it", flush=True)
+                return self.out
             final = {"step": self.steps, "wall_time": round(self.wall_time(), 2), **self.evaluate(), "final": True}
             _append_log(self.out, final)
             self.save()
         finally:
+            for sig, handler in previous_handlers.items():
+                signal.signal(sig, handler)
             if bar is not None:
                 bar.close()
         return self.out
@@ -604,7 +637,7 @@ class Trainer:
 
     def _run_sequential(self, bar) -> None:
         sim = Simulator(self.config, 0, self.base_state, self.worker_episodes.get(0, 0))
-        while self.steps < self.config.steps:
+        while self._running():
             sim.acting.actor.load_state_dict(sac_lib.export_actor_state(self.learner.actor))
             previous = self.steps
             self._add(sim.step(random=not self._learning_started()))
@@ -632,19 +665,17 @@ class Trainer:
             p.start()
         updates_since_sync = 0
         try:
-            while self.steps < cfg.steps:
+            while self._running():
                 waited = time.perf_counter()
-                try:
-                    chunk = out_queue.get(timeout=120)
-                except queue_lib.Empty:
-                    dead = [p.exitcode for p in procs if not p.is_alive()]
-                    raise RuntimeError(f"simulation workers stopped responding (exit codes {dead})")
+                chunk = self._next_chunk(out_queue, procs)
+                if chunk is None:  # asked to stop while waiting
+                    break
                 if self._learning_started():
                     self.learner_wait_s += time.perf_counter() - waited
                 if isinstance(chunk, dict):
                     raise RuntimeError(chunk["error"])
                 for tr in chunk:
-                    if self.steps >= cfg.steps:
+                    if not self._running():
                         break
                     previous = self.steps
                     self._add(tr)
@@ -669,6 +700,18 @@ class Trainer:
                 p.join(timeout=10)
                 if p.is_alive():
                     p.terminate()
+
+    def _next_chunk(self, out_queue, procs, patience_s: float = 120.0):
+        """The workers' next transitions; None when a stop was requested meanwhile."""
+        deadline = time.monotonic() + patience_s
+        while self._stop_signal is None:
+            try:
+                return out_queue.get(timeout=0.5)
+            except queue_lib.Empty:
+                dead = [p.exitcode for p in procs if not p.is_alive()]
+                if len(dead) == len(procs) or time.monotonic() > deadline:
+                    raise RuntimeError(f"simulation workers stopped responding (exit codes {dead})")
+        return None
 
     def _allowance(self) -> int:
         """Environment steps the workers may have taken so far."""

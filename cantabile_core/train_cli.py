@@ -23,6 +23,8 @@ def add_commands(sub) -> None:
     p.add_argument("--sequential", action="store_true", help="plain loop: no simulation worker")
     p.add_argument("--eval-every", type=int, default=10_000)
     p.add_argument("--checkpoint-every", type=int, default=25_000)
+    p.add_argument("--save-every-minutes", type=float, default=10.0,
+                   help="also save the resumable state this often (0: only every --checkpoint-every steps)")
     p.add_argument("--warmup", type=int, default=None, help="random-action steps before learning (default 5000)")
     p.add_argument("--residual-mask", default="fingers", help="fingers | fingers+wrist | fingers+wrist+forearm")
     p.add_argument("--alpha", type=float, default=C.RESIDUAL_ALPHA, help="residual scale")
@@ -61,7 +63,8 @@ def cmd_train(args) -> int:
             song=args.song, method=args.method, out=args.out, steps=args.steps, protocol=args.protocol,
             seed=args.seed, intensity_randomization=args.intensity_randomization, base=args.base, utd=args.utd,
             workers=args.workers, concurrent=not args.sequential, eval_every=args.eval_every,
-            checkpoint_every=args.checkpoint_every, residual_alpha=args.alpha, residual_mask=args.residual_mask,
+            checkpoint_every=args.checkpoint_every,
+            save_every_s=args.save_every_minutes * 60, residual_alpha=args.alpha, residual_mask=args.residual_mask,
             device=args.device, progress=not args.no_progress, hide_fingering=args.hide_fingering,
             fingering=args.fingering, compile=args.compile, sac=sac_config,
         )

@@ -156,3 +156,38 @@ def test_concurrent_training_and_resume_after_kill(tmp_path):
     assert final["steps"] == 500
     steps = [row["step"] for row in checkpoints.read_metrics(out) if "episode_return" in row]
     assert steps == sorted(steps) and steps[-1] <= 500
+
+
+def test_sigterm_stops_cleanly_and_the_run_resumes_where_it_stopped(tmp_path):
+    """SIGTERM (what a scheduler or a session's end sends) saves the state at the current
+    step, not the last checkpoint milestone, exits 0, and the same command resumes."""
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "cantabile_core.cli", "train", "--song", "twinkle", "--method", "e2e", "--steps", "400",
+           "--warmup", "60", "--checkpoint-every", "100000", "--save-every-minutes", "0", "--eval-every", "100000",
+           "--no-progress", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    metrics = out / checkpoints.METRICS
+    deadline = time.time() + 240
+    while time.time() < deadline:  # wait for the first finished episode
+        if metrics.exists() and metrics.read_text().strip():
+            break
+        time.sleep(0.2)
+    else:
+        proc.kill()
+        pytest.fail("the run logged no episodes in time")
+    proc.send_signal(signal.SIGTERM)
+    log, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, log
+    assert "SIGTERM: stopped at step" in log
+    stopped_at = json.loads((out / "train_state" / "state.json").read_text())["steps"]
+    assert 60 < stopped_at < 400  # saved where it stopped: no milestone fell in between
+    assert checkpoints.load_checkpoint(out).config["steps"] == stopped_at
+    assert not any(row.get("final") for row in checkpoints.read_metrics(out))  # no final evaluation yet
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert checkpoints.load_checkpoint(out).config["steps"] == 400
+
+
+def test_bad_save_interval_is_refused(tmp_path):
+    with pytest.raises(train.TrainError, match="save-every-minutes"):
+        tiny_config(tmp_path, save_every_s=-60)
