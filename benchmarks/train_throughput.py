@@ -4,7 +4,8 @@ Runs, in one process and one after the other on the same song:
   naive     the plain learner (fp32, two critic MLPs, one Adam) in a sequential loop
   fast      the fast learner (ensemble critic, fused Adam per network, bf16, ...) with the
             simulation in a worker process, concurrent with the learner
-  compiled  the fast learner with its losses under torch.compile (what long runs use)
+  compiled  the fast learner with its losses under torch.compile and its first layer one
+            dense bf16 matmul (what long runs use)
 and prints each one's steps/s while learning and ms per update, and the ratios against
 naive. Update times are measured in interleaved rounds, so a noisy neighbour hits all
 variants alike.

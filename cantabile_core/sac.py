@@ -22,7 +22,9 @@ the plain version (fp32, two separate critic MLPs, one Adam over everything, den
 first layers) and the fast one (an ensemble critic as one batched matmul, fused Adam per
 network, bf16 autocast on AMX, and the first layer applied to the sparse look-ahead
 inputs as a sum of the weight columns of their non-zero entries) compute the same
-function; `tests/test_sac.py` checks they agree.
+function; `tests/test_sac.py` checks they agree. Under torch.compile (long runs) the
+first layer is one dense bf16 matmul instead: on AMX that beats gathering non-zeros,
+and the learner's saved state is the same in either layout.
 """
 
 import math
@@ -84,12 +86,17 @@ class LearnerOptions:
     bf16: bool = True
     """bf16 autocast for matmuls (AMX on recent Xeons); losses stay fp32"""
     sparse_first_layer: bool = True
-    """first layer on the sparse look-ahead inputs as a sum of weight columns"""
+    """first layer on the sparse look-ahead inputs as a sum of weight columns (eager only)"""
     compile: bool = False
     """torch.compile the two loss computations (fuses the bf16 casts, GELUs and norms).
-    It costs about half a minute of compiling per process, so it pays only on long runs;
-    the first layer then keeps its sparse/dense parameter layout but multiplies densely,
-    because the compiler needs fixed shapes."""
+    It costs about half a minute of compiling per process, so it pays only on long runs.
+    The compiled learner multiplies its first layer densely (one bf16 AMX matmul on fixed
+    shapes beats gathering the look-ahead's non-zeros there), so it ignores
+    `sparse_first_layer`. The saved learner state does not depend on the layout."""
+
+    @property
+    def sparse_layout(self) -> bool:
+        return self.sparse_first_layer and not self.compile
 
     @classmethod
     def plain(cls) -> "LearnerOptions":
@@ -108,6 +115,7 @@ class SparseBatch:
     values: torch.Tensor  # (nnz,)
     offsets: torch.Tensor  # (B,) start of each row in indices
     full: torch.Tensor  # (B, obs_dim), for the plain path
+    sparse_block: torch.Tensor  # (B, n_sparse): the sparse columns, for the weight gradient
 
 
 class ObservationSplit:
@@ -126,7 +134,28 @@ class ObservationSplit:
         counts = torch.bincount(rows, minlength=obs.shape[0])
         offsets = torch.zeros(obs.shape[0], dtype=torch.long, device=obs.device)
         offsets[1:] = torch.cumsum(counts, 0)[:-1]
-        return SparseBatch(obs.index_select(1, self.dense_idx), cols, sparse[rows, cols], offsets, obs)
+        return SparseBatch(obs.index_select(1, self.dense_idx), cols, sparse[rows, cols], offsets, obs, sparse)
+
+
+class _SparseRows(torch.autograd.Function):
+    """sum_j x_j W[j] over each row's non-zeros x_j (an embedding bag), with a backward
+    that forms dL/dW = X^T dL/dY as one matmul on the block of sparse columns (bf16 under
+    autocast) instead of the embedding bag's scatter-add, which costs ten times as much
+    here. The look-ahead's entries are targets, never learned, so X gets no gradient."""
+
+    @staticmethod
+    def forward(ctx, obs: "SparseBatch", weight: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(obs.sparse_block)
+        ctx.weight_dtype = weight.dtype
+        ctx.low_precision = torch.is_autocast_enabled(weight.device.type)  # backward runs outside the autocast
+        return F.embedding_bag(obs.indices, weight, obs.offsets, mode="sum", per_sample_weights=obs.values)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (block,) = ctx.saved_tensors
+        if ctx.low_precision:
+            block, grad = block.to(torch.bfloat16), grad.to(torch.bfloat16)
+        return None, (block.t() @ grad.to(block.dtype)).to(ctx.weight_dtype)
 
 
 class InputLayer(nn.Module):
@@ -137,6 +166,13 @@ class InputLayer(nn.Module):
     (n_sparse, members * out) table whose rows are summed, weighted by the non-zero
     inputs, in an embedding bag: sum_j x_j W[j], exact, and it skips the look-ahead's zeros.
     """
+
+    learner_form = False
+    """Dense layout only: multiply the observation and x separately, all members in one
+    matmul. The same mathematics as [s, x] W, but the gradient skips the (B, obs_dim)
+    input gradient nobody needs and the batch is not copied per member; it rounds
+    differently, so only the learner's own networks use it, and acting networks
+    (evaluation, the studio) keep the form the shipped results were computed with."""
 
     def __init__(self, obs_dim: int, extra_dim: int, out_dim: int, members: int, split: Optional[ObservationSplit]):
         super().__init__()
@@ -152,46 +188,60 @@ class InputLayer(nn.Module):
             self.sparse_weight = nn.Parameter(torch.empty(len(split.sparse_idx), members * out_dim))
             self.load_full_weight(full)
 
+    def join(self, dense: torch.Tensor, sparse: torch.Tensor) -> torch.Tensor:
+        """(members, in, out) from the split layout's two blocks: of the weight, or of any
+        tensor shaped like it (Adam's moments)."""
+        n_dense = len(self.split.dense_idx)
+        full = torch.empty(self.members, self.obs_dim + dense.shape[1] - n_dense, self.out_dim,
+                           dtype=dense.dtype, device=dense.device)
+        full[:, self.split.dense_idx] = dense[:, :n_dense]
+        full[:, self.obs_dim :] = dense[:, n_dense:]
+        full[:, self.split.sparse_idx] = sparse.view(-1, self.members, self.out_dim).permute(1, 0, 2)
+        return full
+
+    def part(self, full: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """The inverse of `join`: (dense block, sparse table)."""
+        dense = torch.cat([full[:, self.split.dense_idx], full[:, self.obs_dim :]], dim=1)
+        sparse = full[:, self.split.sparse_idx].permute(1, 0, 2).reshape(len(self.split.sparse_idx), -1)
+        return dense, sparse
+
     def full_weight(self) -> torch.Tensor:
         """The (members, in, out) weight, whatever the layout."""
         if self.split is None:
             return self.weight.detach()
-        full = torch.empty(self.members, self.obs_dim + self.dense_weight.shape[1] - len(self.split.dense_idx), self.out_dim,
-                           device=self.dense_weight.device)
-        n_dense = len(self.split.dense_idx)
-        full[:, self.split.dense_idx] = self.dense_weight.detach()[:, :n_dense]
-        full[:, self.obs_dim :] = self.dense_weight.detach()[:, n_dense:]
-        full[:, self.split.sparse_idx] = self.sparse_weight.detach().view(-1, self.members, self.out_dim).permute(1, 0, 2)
-        return full
+        return self.join(self.dense_weight.detach(), self.sparse_weight.detach())
 
     @torch.no_grad()
     def load_full_weight(self, full: torch.Tensor) -> None:
         if self.split is None:
             self.weight.copy_(full)
             return
-        dense = torch.cat([full[:, self.split.dense_idx], full[:, self.obs_dim :]], dim=1)
+        dense, sparse = self.part(full)
         self.dense_weight.copy_(dense)
-        self.sparse_weight.copy_(full[:, self.split.sparse_idx].permute(1, 0, 2).reshape(len(self.split.sparse_idx), -1))
+        self.sparse_weight.copy_(sparse)
 
     def forward(self, obs, extra: Optional[torch.Tensor] = None) -> torch.Tensor:
         """obs: a tensor (B, obs_dim) or a SparseBatch; extra: (B, n_x). Returns (members, B, out)."""
-        if self.split is not None and not isinstance(obs, SparseBatch):
-            # The split layout multiplied densely (fixed shapes, for the compiler): columns
-            # reordered as [sparse, dense, extra] against the weight blocks in that order.
-            parts = [obs.index_select(1, self.split.sparse_idx), obs.index_select(1, self.split.dense_idx)]
-            x = torch.cat(parts if extra is None else parts + [extra], dim=1)
-            n_sparse = self.sparse_weight.shape[0]
-            sparse_w = self.sparse_weight.view(n_sparse, self.members, self.out_dim).permute(1, 0, 2)
-            return torch.matmul(x.unsqueeze(0), torch.cat([sparse_w, self.dense_weight], dim=1)) + self.bias
         if self.split is not None:
             inputs = obs.dense if extra is None else torch.cat([obs.dense, extra], dim=1)
             y = torch.matmul(inputs.unsqueeze(0), self.dense_weight) + self.bias
-            bag = F.embedding_bag(obs.indices, self.sparse_weight, obs.offsets, mode="sum", per_sample_weights=obs.values)
+            bag = _SparseRows.apply(obs, self.sparse_weight)
             return y + bag.view(-1, self.members, self.out_dim).transpose(0, 1).to(y.dtype)
         x = obs.full if isinstance(obs, SparseBatch) else obs
+        if self.learner_form:
+            y = _members_matmul(x, self.weight[:, : self.obs_dim])
+            if extra is not None:
+                y = y + _members_matmul(extra, self.weight[:, self.obs_dim :])
+            return y + self.bias
         if extra is not None:
             x = torch.cat([x, extra], dim=1)
         return torch.matmul(x.unsqueeze(0), self.weight) + self.bias
+
+
+def _members_matmul(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """x (B, n) times each member's w[m] (n, out), as one (B, n) x (n, m * out) matmul."""
+    members, n, out = w.shape
+    return (x @ w.permute(1, 0, 2).reshape(n, members * out)).view(-1, members, out).permute(1, 0, 2)
 
 
 class EnsembleLinear(nn.Module):
@@ -370,13 +420,17 @@ class SACLearner:
         torch.manual_seed(seed)
         self.extra_dim = extra_dim
         self.split = (ObservationSplit(obs_dim, sparse_columns, device)
-                      if (self.options.sparse_first_layer and len(sparse_columns)) else None)
+                      if (self.options.sparse_layout and len(sparse_columns)) else None)
         fused = self.options.fused_critic
         self.actor = Actor(obs_dim, act_dim, low, high, self.config, self.split, extra_dim).to(self.device)
         self.critic = Critics(obs_dim, extra_dim + act_dim, self.config, self.split, fused).to(self.device)
         self.target_critic = Critics(obs_dim, extra_dim + act_dim, self.config, self.split, fused).to(self.device)
         self.target_critic.load_state_dict(self.critic.state_dict())
         self.target_critic.requires_grad_(False)
+        if self.options.compile:
+            for layer in (m for net in (self.actor, self.critic, self.target_critic) for m in net.modules()):
+                if isinstance(layer, InputLayer):
+                    layer.learner_form = True
         self.log_alpha = torch.tensor(math.log(self.config.init_temperature), device=self.device, requires_grad=True)
         self.target_entropy = -self.config.target_entropy_scale * act_dim
         self._build_optimizers()
@@ -414,7 +468,7 @@ class SACLearner:
         return torch.autocast(self.device.type, enabled=False)
 
     def _inputs(self, obs: torch.Tensor):
-        if self.split is None or self.options.compile:
+        if self.split is None:
             return obs
         return self.split.split(obs)
 
@@ -485,23 +539,85 @@ class SACLearner:
 
     # State.
 
+    def _modules(self) -> Dict[str, nn.Module]:
+        return {"actor": self.actor, "critic": self.critic, "target_critic": self.target_critic}
+
+    def _owners(self) -> Dict[int, Tuple[str, str]]:
+        """id(parameter) -> (network, parameter name)."""
+        owners = {id(p): (prefix, name) for prefix, m in self._modules().items() for name, p in m.named_parameters()}
+        owners[id(self.log_alpha)] = ("log_alpha", "")
+        return owners
+
     def state_tensors(self) -> Dict[str, torch.Tensor]:
-        """Every tensor needed to resume: networks, optimiser moments, temperature."""
-        out = {}
-        for prefix, module in (("actor", self.actor), ("critic", self.critic), ("target_critic", self.target_critic)):
-            for k, v in module.state_dict().items():
+        """Every tensor needed to resume: networks, optimiser moments, temperature.
+
+        The first layers (weights and their Adam moments) are stored in the plain
+        (members, in, out) layout whatever layout this learner trains in, so a state saved
+        by the eager (sparse) learner resumes in the compiled (dense) one and back.
+        """
+        out = {"state_format": torch.tensor([STATE_FORMAT])}
+        for prefix, module in self._modules().items():
+            for k, v in _join_inputs(module, module.state_dict()).items():
                 out[f"{prefix}.{k}"] = v
         out["log_alpha"] = self.log_alpha.detach().reshape(1)
-        for name, opt in self.optimizers.items():
-            state = opt.state_dict()
-            for idx, s in state["state"].items():
-                for k, v in s.items():
-                    out[f"optim.{name}.{idx}.{k}"] = v.detach().clone() if torch.is_tensor(v) else torch.tensor(v)
+        owners, modules = self._owners(), self._modules()
+        for opt_name, opt in self.optimizers.items():
+            moments: Dict[str, Dict[str, Dict[str, torch.Tensor]]] = {}  # network -> moment -> {param: tensor}
+            for group in opt.param_groups:
+                for param in group["params"]:
+                    prefix, name = owners[id(param)]
+                    for k, v in opt.state.get(param, {}).items():
+                        if k == "step":  # every parameter of one optimiser steps together
+                            out[f"optim.{opt_name}.step"] = v.detach().clone() if torch.is_tensor(v) else torch.tensor(v)
+                        else:
+                            moments.setdefault(prefix, {}).setdefault(k, {})[name] = v
+            for prefix, by_kind in moments.items():
+                for k, values in by_kind.items():
+                    joined = _join_inputs(modules[prefix], values) if prefix in modules else values
+                    for name, v in joined.items():
+                        out[f"optim.{opt_name}.{_key(prefix, name)}.{k}"] = v.detach().clone()
         out["updates"] = torch.tensor([self.updates], dtype=torch.int64)
         return out
 
     def load_state_tensors(self, tensors: Dict[str, torch.Tensor]) -> None:
-        for prefix, module in (("actor", self.actor), ("critic", self.critic), ("target_critic", self.target_critic)):
+        if "state_format" not in tensors:
+            self._load_legacy_state(tensors)
+            return
+        if int(tensors["state_format"][0]) != STATE_FORMAT:
+            raise ValueError(f"learner state format {int(tensors['state_format'][0])}; this version reads {STATE_FORMAT}")
+        modules = self._modules()
+        for prefix, module in modules.items():
+            state = {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
+            module.load_state_dict(_part_inputs(module, state))
+        with torch.no_grad():
+            self.log_alpha.copy_(tensors["log_alpha"][0])
+        owners = self._owners()
+        for opt_name, opt in self.optimizers.items():
+            step = tensors.get(f"optim.{opt_name}.step")
+            params = [p for group in opt.param_groups for p in group["params"]]
+            per_param: Dict[int, Dict[str, torch.Tensor]] = {}
+            if step is not None:
+                by_network: Dict[str, Dict[str, Dict[str, torch.Tensor]]] = {}
+                head = f"optim.{opt_name}."
+                for key, v in tensors.items():
+                    if key.startswith(head) and key != head + "step":
+                        rest, k = key[len(head) :].rsplit(".", 1)
+                        prefix, _, name = rest.partition(".")
+                        by_network.setdefault(prefix, {}).setdefault(k, {})[name] = v
+                parted = {prefix: {k: (_part_inputs(modules[prefix], vals) if prefix in modules else vals)
+                                   for k, vals in by_kind.items()} for prefix, by_kind in by_network.items()}
+                for idx, param in enumerate(params):
+                    prefix, name = owners[id(param)]
+                    per_param[idx] = {"step": step.clone(), **{k: vals[name] for k, vals in parted[prefix].items()}}
+            state = opt.state_dict()
+            state["state"] = per_param
+            opt.load_state_dict(state)
+        self.updates = int(tensors["updates"][0])
+
+    def _load_legacy_state(self, tensors: Dict[str, torch.Tensor]) -> None:
+        """States saved before the layout-free format: optimiser moments by parameter
+        index, first layers in the layout they trained in (which must be this one's)."""
+        for prefix, module in self._modules().items():
             module.load_state_dict({k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + ".")})
         with torch.no_grad():
             self.log_alpha.copy_(tensors["log_alpha"][0])
@@ -516,3 +632,39 @@ class SACLearner:
             state["state"] = per_param
             opt.load_state_dict(state)
         self.updates = int(tensors["updates"][0])
+
+
+STATE_FORMAT = 2  # 2: layout-free (first layers joined, moments by parameter name)
+
+
+def is_legacy_state(tensors: Dict[str, torch.Tensor]) -> bool:
+    return "state_format" not in tensors
+
+
+def _key(prefix: str, name: str) -> str:
+    return f"{prefix}.{name}" if name else prefix
+
+
+def _input_layers(module: nn.Module):
+    for name, sub in module.named_modules():
+        if isinstance(sub, InputLayer) and sub.split is not None:
+            yield (f"{name}." if name else ""), sub
+
+
+def _join_inputs(module: nn.Module, state: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    """A dict keyed like `module`'s parameters (weights, or Adam moments) with each split
+    first layer's two blocks replaced by its plain `weight`."""
+    state = dict(state)
+    for p, layer in _input_layers(module):
+        if p + "dense_weight" in state:
+            state[p + "weight"] = layer.join(state.pop(p + "dense_weight"), state.pop(p + "sparse_weight"))
+    return state
+
+
+def _part_inputs(module: nn.Module, state: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    """The inverse of `_join_inputs`, for loading into `module`'s layout."""
+    state = dict(state)
+    for p, layer in _input_layers(module):
+        if p + "weight" in state:
+            state[p + "dense_weight"], state[p + "sparse_weight"] = (t.contiguous() for t in layer.part(state.pop(p + "weight")))
+    return state

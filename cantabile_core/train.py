@@ -375,16 +375,18 @@ class Trainer:
         layout = env.observation_layout
         sparse_columns = self._sparse_columns(layout)
         saved = _train_state_dir(self.out)
-        if saved is not None:  # a resumed run keeps the layout its learner state was saved in
+        self._saved_learner_options = None
+        if saved is not None:  # a resumed run keeps its critics' and optimisers' layout
             previous = json.loads((saved / "state.json").read_text())["config"].get("learner")
-            if previous:  # the parameter layout is kept; whether to compile is decided afresh
+            if previous:  # whether to compile is decided afresh (the saved state does not depend on it)
                 previous.pop("compile", None)
-                config.learner = sac_lib.LearnerOptions(**previous)
+                config.learner = self._saved_learner_options = sac_lib.LearnerOptions(**previous)
         config.learner = replace(config.learner, compile=_use_compile(config, self.device))
-        self.learner = sac_lib.SACLearner(
-            env.observation_dim, env.action_dim, low, high, config.sac, config.learner,
+        self._new_learner = lambda options: sac_lib.SACLearner(
+            env.observation_dim, env.action_dim, low, high, config.sac, options,
             sparse_columns, extra_dim, str(self.device), config.seed,
         )
+        self.learner = self._new_learner(config.learner)
         self.buffer = None
         self.extra_dim = extra_dim
         self.steps = 0
@@ -497,7 +499,14 @@ class Trainer:
                     f"{self.out} holds a run with {key}={previous[key]!r}, not {getattr(self.config, key)!r}; "
                     "use another --out or the same settings to resume"
                 )
-        self.learner.load_state_tensors(load_file(str(state_dir / "learner.safetensors")))
+        tensors = load_file(str(state_dir / "learner.safetensors"))
+        if sac_lib.is_legacy_state(tensors):
+            # Saved before the layout-free format, in the layout it trained in (the sparse
+            # one, compiled or not): read it into that layout, then carry it over.
+            legacy = self._new_learner(replace(self._saved_learner_options or self.config.learner, compile=False))
+            legacy.load_state_tensors(tensors)
+            tensors = legacy.state_tensors()
+        self.learner.load_state_tensors(tensors)
         self.buffer = self._replay_cls.load(state_dir / "replay")
         self.buffer._open = {}  # the interrupted episodes restart
         self.steps, self.episodes = state["steps"], state["episodes"]

@@ -128,3 +128,63 @@ def test_tanh_log_prob_matches_change_of_variables():
     expected = dist.log_prob(inner * actor.scale + actor.center).sum(-1)
     close = inner.abs().max(-1).values < 0.99
     assert torch.allclose(log_prob[close], expected[close], atol=1e-2)
+
+
+def _trained_learner(options, sparse, seed=1, updates=2):
+    obs_dim, act_dim = 40, 5
+    learner = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), options=options,
+                             sparse_columns=sparse, seed=seed)
+    for i in range(updates):
+        torch.manual_seed(100 + i)
+        learner.update(_random_batch(obs_dim, act_dim, sparse, seed=i))
+    return learner
+
+
+def _legacy_state(learner):
+    """The learner state as runs before the layout-free format wrote it: networks in
+    their own layout, optimiser moments by parameter index."""
+    out = {}
+    for prefix, module in (("actor", learner.actor), ("critic", learner.critic), ("target_critic", learner.target_critic)):
+        out.update({f"{prefix}.{k}": v for k, v in module.state_dict().items()})
+    out["log_alpha"] = learner.log_alpha.detach().reshape(1)
+    for name, opt in learner.optimizers.items():
+        for idx, st in opt.state_dict()["state"].items():
+            out.update({f"optim.{name}.{idx}.{k}": v.clone() for k, v in st.items()})
+    out["updates"] = torch.tensor([learner.updates])
+    return out
+
+
+@pytest.mark.parametrize("source_sparse", [True, False])
+def test_learner_state_resumes_across_first_layer_layouts(source_sparse):
+    """A state saved by the sparse (eager) learner resumes in the dense (compiled) one and
+    back: the same weights, the same Adam moments, hence the same next update."""
+    sparse = list(range(0, 30))
+    fp32 = dict(bf16=False)
+    source = _trained_learner(sac.LearnerOptions(sparse_first_layer=source_sparse, **fp32), sparse)
+    target = _trained_learner(sac.LearnerOptions(sparse_first_layer=not source_sparse, **fp32), sparse, seed=5, updates=0)
+    assert (source.split is None) != (target.split is None)
+    target.load_state_tensors(source.state_tensors())
+    assert target.updates == source.updates == 2
+    batch = _random_batch(40, 5, sparse, seed=9)
+    losses = []
+    for learner in (source, target):
+        torch.manual_seed(3)
+        losses.append(learner.update(batch))
+    for key in ("losses/qf_loss", "losses/actor_loss", "losses/alpha"):
+        assert losses[0][key] == pytest.approx(losses[1][key], rel=1e-5, abs=1e-6), key
+    for k, v in sac.export_actor_state(source.actor).items():
+        assert torch.allclose(v, sac.export_actor_state(target.actor)[k], atol=1e-6), k
+
+
+def test_legacy_learner_state_still_loads_in_its_own_layout():
+    sparse = list(range(0, 30))
+    options = sac.LearnerOptions(bf16=False)
+    source = _trained_learner(options, sparse)
+    legacy = _legacy_state(source)
+    assert sac.is_legacy_state(legacy) and not sac.is_legacy_state(source.state_tensors())
+    target = _trained_learner(options, sparse, seed=5, updates=0)
+    target.load_state_tensors(legacy)
+    a, b = source.state_tensors(), target.state_tensors()
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
