@@ -271,7 +271,8 @@ def _worker_main(config, worker, base_state, episode, shared, version, lock, all
         chunk: List[dict] = []
         parent = os.getppid()
         while not stop.is_set():
-            if os.getppid() != parent:  # the learner died (e.g. kill -9): do not linger
+            if os.getppid() != parent:  # the learner died (e.g. kill -9): do not linger, and do not
+                out_queue.cancel_join_thread()  # wait at exit to flush transitions nobody will read
                 return
             if version.value != seen_version:
                 with lock:

@@ -191,3 +191,33 @@ def test_sigterm_stops_cleanly_and_the_run_resumes_where_it_stopped(tmp_path):
 def test_bad_save_interval_is_refused(tmp_path):
     with pytest.raises(train.TrainError, match="save-every-minutes"):
         tiny_config(tmp_path, save_every_s=-60)
+
+
+def test_workers_exit_when_the_learner_is_killed(tmp_path):
+    """kill -9 of the learner alone must not leave simulation workers behind (they used to
+    hang at exit, flushing transitions into a queue nobody reads)."""
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "cantabile_core.cli", "train", "--song", "twinkle", "--method", "e2e", "--steps", "100000",
+           "--warmup", "60", "--eval-every", "100000", "--no-progress", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    metrics = out / checkpoints.METRICS
+    deadline = time.time() + 240
+    while not (metrics.exists() and metrics.read_text().strip()):
+        if time.time() > deadline:
+            os.killpg(proc.pid, signal.SIGKILL)
+            pytest.fail("the run logged no episode in time")
+        time.sleep(0.2)
+    proc.kill()  # the learner only, not its process group
+    proc.wait()
+
+    def group_alive():
+        r = subprocess.run(["pgrep", "-g", str(proc.pid)], capture_output=True, text=True)
+        return r.stdout.split()
+
+    deadline = time.time() + 30
+    while group_alive() and time.time() < deadline:
+        time.sleep(0.5)
+    left = group_alive()
+    if left:
+        os.killpg(proc.pid, signal.SIGKILL)
+    assert not left, f"processes left behind: {left}"
