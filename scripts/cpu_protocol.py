@@ -1,0 +1,134 @@
+"""Trains the whole cpu protocol behind RESULTS.md, a few runs at a time, and keeps going.
+
+Every run is a plain `cantabile train ... --protocol cpu --seed 0 --out RUNS/<song>/<name>`,
+so each one resumes from its own saved state and a finished one is skipped. A residual
+starts as soon as its base snapshot (`<base run>/base`, written at 8/11 of the baseline)
+exists. Runs are taken in the order below; a run that fails is retried twice, then left.
+SIGTERM or Ctrl-C stops the runs cleanly (each saves its state) and then this script.
+
+    python scripts/cpu_protocol.py --runs-dir ~/cantabile-runs [--slots 2] [--song nocturne]
+
+Ship a finished run with `python scripts/ship_checkpoint.py RUNS/<song>/<name> <name>`.
+"""
+
+import argparse
+import json
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Optional
+
+RETRIES = 2
+
+
+@dataclass(frozen=True)
+class Run:
+    song: str
+    name: str
+    args: tuple
+    base: Optional[str] = None  # name of the baseline run whose base snapshot this residual needs
+
+    @property
+    def key(self) -> str:
+        return f"{self.song}/{self.name}"
+
+
+def protocol() -> List[Run]:
+    runs = []
+    for song in ("nocturne", "clair_de_lune"):
+        runs += [
+            Run(song, "robopianist", ("--method", "robopianist")),
+            Run(song, "e2e", ("--method", "e2e")),
+            Run(song, "residual_e2e", ("--method", "residual"), base="e2e"),
+            Run(song, "residual_rp", ("--method", "residual"), base="robopianist"),
+        ]
+        if song == "nocturne":
+            runs.append(Run(song, "e2e_ot", ("--method", "e2e", "--hide-fingering")))
+        else:
+            runs.insert(len(runs) - 4, Run(song, "e2e_ir", ("--method", "e2e", "--intensity-randomization")))
+    return runs
+
+
+def finished(out: Path) -> bool:
+    config = out / "config.json"
+    if not config.exists():
+        return False
+    c = json.loads(config.read_text())
+    return c["steps"] >= c["budget_steps"]
+
+
+def command(run: Run, runs_dir: Path) -> List[str]:
+    cmd = [sys.executable, "-m", "cantabile_core.cli", "train", "--song", run.song, *run.args,
+           "--protocol", "cpu", "--seed", "0", "--no-progress", "--out", str(runs_dir / run.key)]
+    if run.base:
+        cmd += ["--base", str(runs_dir / run.song / run.base / "base")]
+    return cmd
+
+
+def ready(run: Run, runs_dir: Path) -> bool:
+    return run.base is None or (runs_dir / run.song / run.base / "base" / "config.json").exists()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--runs-dir", type=Path, required=True)
+    parser.add_argument("--slots", type=int, default=2, help="runs at once (one per core pair of learner and simulation)")
+    parser.add_argument("--song", choices=("nocturne", "clair_de_lune"), default=None, help="only this song's runs")
+    args = parser.parse_args()
+    if args.slots < 1:
+        parser.error(f"--slots must be at least 1, got {args.slots}")
+    runs = [r for r in protocol() if args.song in (None, r.song)]
+    args.runs_dir.mkdir(parents=True, exist_ok=True)
+    running: Dict[str, subprocess.Popen] = {}
+    failures: Dict[str, int] = {}
+    stopping = []
+
+    def stop(signum, _frame):
+        stopping.append(signum)
+        for proc in running.values():
+            proc.send_signal(signal.SIGTERM)
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+
+    def log(message: str) -> None:
+        print(f"{time.strftime('%H:%M:%S')} {message}", flush=True)
+
+    while True:
+        for key, proc in list(running.items()):
+            if proc.poll() is not None:
+                del running[key]
+                if proc.returncode != 0 and not stopping:
+                    failures[key] = failures.get(key, 0) + 1
+                    log(f"{key} exited with {proc.returncode} (failure {failures[key]} of {RETRIES + 1}); "
+                        f"see {args.runs_dir / key}.log")
+                else:
+                    log(f"{key} stopped ({proc.returncode})")
+        if stopping:
+            if not running:
+                return 0
+            time.sleep(0.5)
+            continue
+        pending = [r for r in runs if r.key not in running and failures.get(r.key, 0) <= RETRIES
+                   and not finished(args.runs_dir / r.key)]
+        if not pending and not running:
+            log("every run of the protocol is finished")
+            return 0
+        for run in pending:
+            if len(running) >= args.slots:
+                break
+            if ready(run, args.runs_dir):
+                logfile = (args.runs_dir / f"{run.key}.log")
+                logfile.parent.mkdir(parents=True, exist_ok=True)
+                with open(logfile, "ab") as out:
+                    running[run.key] = subprocess.Popen(command(run, args.runs_dir), stdout=out, stderr=subprocess.STDOUT,
+                                                        stdin=subprocess.DEVNULL)
+                log(f"started {run.key} (pid {running[run.key].pid})")
+        time.sleep(10)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

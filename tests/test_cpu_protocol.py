@@ -1,0 +1,51 @@
+"""The protocol runner's plan: which runs, in which order, with which arguments."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+from cantabile_core import cli, train
+
+ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("cpu_protocol", ROOT / "scripts" / "cpu_protocol.py")
+cpu_protocol = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(cpu_protocol)
+
+
+def test_protocol_covers_every_shipped_method_and_commands_parse(tmp_path):
+    runs = cpu_protocol.protocol()
+    assert {r.key for r in runs} == {
+        *(f"{song}/{m}" for song in ("nocturne", "clair_de_lune") for m in ("robopianist", "e2e", "residual_e2e", "residual_rp")),
+        "nocturne/e2e_ot", "clair_de_lune/e2e_ir",
+    }
+    parser = cli.build_parser()
+    for run in runs:
+        cmd = cpu_protocol.command(run, tmp_path)
+        args = parser.parse_args(cmd[cmd.index("train"):])
+        assert args.protocol == "cpu" and args.seed == 0 and args.out == tmp_path / run.song / run.name
+        if run.name.startswith("residual"):
+            assert args.method == "residual" and args.base == tmp_path / run.song / run.base / "base"
+        # the trainer accepts it (the budget comes from the protocol)
+        config = train.TrainConfig(song=args.song, method=args.method, out=args.out, base=args.base,
+                                   hide_fingering=args.hide_fingering,
+                                   intensity_randomization=args.intensity_randomization)
+        assert config.steps == train.PROTOCOLS["cpu"]["residual" if run.base else "baseline"]
+    keys = [r.key for r in runs]
+    for run in runs:  # a residual comes after the run that makes its base
+        if run.base:
+            assert keys.index(f"{run.song}/{run.base}") < keys.index(run.key)
+
+
+def test_ready_and_finished(tmp_path):
+    residual = next(r for r in cpu_protocol.protocol() if r.key == "nocturne/residual_e2e")
+    assert not cpu_protocol.ready(residual, tmp_path)
+    base = tmp_path / "nocturne" / "e2e" / "base"
+    base.mkdir(parents=True)
+    (base / "config.json").write_text("{}")
+    assert cpu_protocol.ready(residual, tmp_path)
+    out = tmp_path / "nocturne" / "e2e"
+    assert not cpu_protocol.finished(out)
+    (out / "config.json").write_text(json.dumps({"steps": 150_000, "budget_steps": 275_000}))
+    assert not cpu_protocol.finished(out)
+    (out / "config.json").write_text(json.dumps({"steps": 275_000, "budget_steps": 275_000}))
+    assert cpu_protocol.finished(out)
