@@ -223,6 +223,8 @@ class InputLayer(nn.Module):
     def forward(self, obs, extra: Optional[torch.Tensor] = None) -> torch.Tensor:
         """obs: a tensor (B, obs_dim) or a SparseBatch; extra: (B, n_x). Returns (members, B, out)."""
         if self.split is not None:
+            if not isinstance(obs, SparseBatch):
+                obs = self.split.split(obs)
             inputs = obs.dense if extra is None else torch.cat([obs.dense, extra], dim=1)
             y = torch.matmul(inputs.unsqueeze(0), self.dense_weight) + self.bias
             bag = _SparseRows.apply(obs, self.sparse_weight)

@@ -188,3 +188,12 @@ def test_legacy_learner_state_still_loads_in_its_own_layout():
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
+
+
+def test_sparse_learner_acts_on_plain_observations():
+    obs_dim, act_dim, sparse = 40, 5, list(range(0, 30))
+    learner = _trained_learner(sac.LearnerOptions(bf16=False), sparse, updates=0)
+    plain = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), options=sac.LearnerOptions.plain(), seed=2)
+    sac.copy_weights(learner.actor, plain.actor)
+    obs = _random_batch(obs_dim, act_dim, sparse).obs[0].numpy()
+    assert np.allclose(learner.act(obs, deterministic=True), plain.act(obs, deterministic=True), atol=1e-5)
