@@ -3,10 +3,15 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "disable")
+# The product runs its networks on one thread (trainer, eval, studio). Tests do the same:
+# on a busy 2-core machine, OpenMP threads waiting on each other make a small network's
+# thousands of kernels crawl (the point-mass test took over 20 minutes beside two runs).
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
