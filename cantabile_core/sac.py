@@ -582,58 +582,55 @@ class SACLearner:
         return out
 
     def load_state_tensors(self, tensors: Dict[str, torch.Tensor]) -> None:
-        if "state_format" not in tensors:
-            self._load_legacy_state(tensors)
-            return
-        if int(tensors["state_format"][0]) != STATE_FORMAT:
+        """Loads `state_tensors()` output, or a legacy state (saved before the layout-free
+        format: moments by parameter index, first layers in the layout they trained in,
+        which must then be this learner's)."""
+        legacy = is_legacy_state(tensors)
+        if not legacy and int(tensors["state_format"][0]) != STATE_FORMAT:
             raise ValueError(f"learner state format {int(tensors['state_format'][0])}; this version reads {STATE_FORMAT}")
         modules = self._modules()
         for prefix, module in modules.items():
             state = {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
-            module.load_state_dict(_part_inputs(module, state))
+            module.load_state_dict(_part_inputs(module, state))  # a legacy state has nothing to part
         with torch.no_grad():
             self.log_alpha.copy_(tensors["log_alpha"][0])
-        owners = self._owners()
         for opt_name, opt in self.optimizers.items():
-            step = tensors.get(f"optim.{opt_name}.step")
-            params = [p for group in opt.param_groups for p in group["params"]]
-            per_param: Dict[int, Dict[str, torch.Tensor]] = {}
-            if step is not None:
-                by_network: Dict[str, Dict[str, Dict[str, torch.Tensor]]] = {}
-                head = f"optim.{opt_name}."
-                for key, v in tensors.items():
-                    if key.startswith(head) and key != head + "step":
-                        rest, k = key[len(head) :].rsplit(".", 1)
-                        prefix, _, name = rest.partition(".")
-                        by_network.setdefault(prefix, {}).setdefault(k, {})[name] = v
-                parted = {prefix: {k: (_part_inputs(modules[prefix], vals) if prefix in modules else vals)
-                                   for k, vals in by_kind.items()} for prefix, by_kind in by_network.items()}
-                for idx, param in enumerate(params):
-                    prefix, name = owners[id(param)]
-                    per_param[idx] = {"step": step.clone(), **{k: vals[name] for k, vals in parted[prefix].items()}}
             state = opt.state_dict()
-            state["state"] = per_param
+            state["state"] = _moments_by_index(tensors, opt_name) if legacy else self._moments_by_name(tensors, opt_name, opt)
             opt.load_state_dict(state)
         self.updates = int(tensors["updates"][0])
 
-    def _load_legacy_state(self, tensors: Dict[str, torch.Tensor]) -> None:
-        """States saved before the layout-free format: optimiser moments by parameter
-        index, first layers in the layout they trained in (which must be this one's)."""
-        for prefix, module in self._modules().items():
-            module.load_state_dict({k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + ".")})
-        with torch.no_grad():
-            self.log_alpha.copy_(tensors["log_alpha"][0])
-        for name, opt in self.optimizers.items():
-            state = opt.state_dict()
-            prefix = f"optim.{name}."
-            per_param: Dict[int, Dict[str, torch.Tensor]] = {}
-            for k, v in tensors.items():
-                if k.startswith(prefix):
-                    idx, field_name = k[len(prefix) :].split(".", 1)
-                    per_param.setdefault(int(idx), {})[field_name] = v
-            state["state"] = per_param
-            opt.load_state_dict(state)
-        self.updates = int(tensors["updates"][0])
+    def _moments_by_name(self, tensors, opt_name: str, opt) -> Dict[int, Dict[str, torch.Tensor]]:
+        """Adam's per-parameter state for `opt`, from the layout-free keys."""
+        step = tensors.get(f"optim.{opt_name}.step")
+        if step is None:  # never stepped
+            return {}
+        modules, owners = self._modules(), self._owners()
+        by_network: Dict[str, Dict[str, Dict[str, torch.Tensor]]] = {}
+        head = f"optim.{opt_name}."
+        for key, v in tensors.items():
+            if key.startswith(head) and key != head + "step":
+                rest, k = key[len(head) :].rsplit(".", 1)
+                prefix, _, name = rest.partition(".")
+                by_network.setdefault(prefix, {}).setdefault(k, {})[name] = v
+        parted = {prefix: {k: (_part_inputs(modules[prefix], vals) if prefix in modules else vals)
+                           for k, vals in by_kind.items()} for prefix, by_kind in by_network.items()}
+        per_param = {}
+        for idx, param in enumerate(p for group in opt.param_groups for p in group["params"]):
+            prefix, name = owners[id(param)]
+            per_param[idx] = {"step": step.clone(), **{k: vals[name] for k, vals in parted[prefix].items()}}
+        return per_param
+
+
+def _moments_by_index(tensors, opt_name: str) -> Dict[int, Dict[str, torch.Tensor]]:
+    """Adam's per-parameter state for optimiser `opt_name`, from a legacy state's keys."""
+    prefix = f"optim.{opt_name}."
+    per_param: Dict[int, Dict[str, torch.Tensor]] = {}
+    for k, v in tensors.items():
+        if k.startswith(prefix):
+            idx, field_name = k[len(prefix) :].split(".", 1)
+            per_param.setdefault(int(idx), {})[field_name] = v
+    return per_param
 
 
 STATE_FORMAT = 2  # 2: layout-free (first layers joined, moments by parameter name)

@@ -376,12 +376,11 @@ class Trainer:
         layout = env.observation_layout
         sparse_columns = self._sparse_columns(layout)
         saved = _train_state_dir(self.out)
-        self._saved_learner_options = None
         if saved is not None:  # a resumed run keeps its critics' and optimisers' layout
             previous = json.loads((saved / "state.json").read_text())["config"].get("learner")
             if previous:  # whether to compile is decided afresh (the saved state does not depend on it)
                 previous.pop("compile", None)
-                config.learner = self._saved_learner_options = sac_lib.LearnerOptions(**previous)
+                config.learner = sac_lib.LearnerOptions(**previous)
         config.learner = replace(config.learner, compile=_use_compile(config, self.device))
         self._new_learner = lambda options: sac_lib.SACLearner(
             env.observation_dim, env.action_dim, low, high, config.sac, options,
@@ -504,7 +503,7 @@ class Trainer:
         if sac_lib.is_legacy_state(tensors):
             # Saved before the layout-free format, in the layout it trained in (the sparse
             # one, compiled or not): read it into that layout, then carry it over.
-            legacy = self._new_learner(replace(self._saved_learner_options or self.config.learner, compile=False))
+            legacy = self._new_learner(replace(self.config.learner, compile=False))
             legacy.load_state_tensors(tensors)
             tensors = legacy.state_tensors()
         self.learner.load_state_tensors(tensors)

@@ -37,19 +37,20 @@ class Run:
 
 
 def protocol() -> List[Run]:
-    runs = []
-    for song in ("nocturne", "clair_de_lune"):
-        runs += [
+    def methods(song: str) -> List[Run]:
+        return [
             Run(song, "robopianist", ("--method", "robopianist")),
             Run(song, "e2e", ("--method", "e2e")),
             Run(song, "residual_e2e", ("--method", "residual"), base="e2e"),
             Run(song, "residual_rp", ("--method", "residual"), base="robopianist"),
         ]
-        if song == "nocturne":
-            runs.append(Run(song, "e2e_ot", ("--method", "e2e", "--hide-fingering")))
-        else:
-            runs.insert(len(runs) - 4, Run(song, "e2e_ir", ("--method", "e2e", "--intensity-randomization")))
-    return runs
+
+    return [
+        *methods("nocturne"),
+        Run("nocturne", "e2e_ot", ("--method", "e2e", "--hide-fingering")),
+        Run("clair_de_lune", "e2e_ir", ("--method", "e2e", "--intensity-randomization")),  # the studio's policy
+        *methods("clair_de_lune"),
+    ]
 
 
 def finished(out: Path) -> bool:
@@ -121,7 +122,7 @@ def main() -> int:
             if len(running) >= args.slots:
                 break
             if ready(run, args.runs_dir):
-                logfile = (args.runs_dir / f"{run.key}.log")
+                logfile = args.runs_dir / f"{run.key}.log"
                 logfile.parent.mkdir(parents=True, exist_ok=True)
                 with open(logfile, "ab") as out:
                     running[run.key] = subprocess.Popen(command(run, args.runs_dir), stdout=out, stderr=subprocess.STDOUT,
