@@ -7,6 +7,7 @@ exists. Runs are taken in the order below; a run that fails is retried twice, th
 SIGTERM or Ctrl-C stops the runs cleanly (each saves its state) and then this script.
 
     python scripts/cpu_protocol.py --runs-dir ~/cantabile-runs [--slots 2] [--song nocturne]
+        [--runs nocturne/robopianist nocturne/residual_e2e ...]   # only these, in this order
 
 Ship a finished run with `python scripts/ship_checkpoint.py RUNS/<song>/<name> <name>`.
 """
@@ -53,6 +54,21 @@ def protocol() -> List[Run]:
     ]
 
 
+def plan(song: Optional[str] = None, keys: Optional[List[str]] = None) -> List[Run]:
+    """The runs to take, in order: the protocol's (one song's, with `song`), or just `keys`
+    in the order given (to bring forward the runs a comparison needs first)."""
+    runs = [r for r in protocol() if song in (None, r.song)]
+    if not keys:
+        return runs
+    by_key = {r.key: r for r in runs}
+    unknown = [k for k in keys if k not in by_key]
+    if unknown:
+        raise ValueError(f"unknown run(s) {', '.join(unknown)}; valid: {', '.join(by_key)}")
+    if len(set(keys)) != len(keys):
+        raise ValueError(f"a run is listed twice in {' '.join(keys)}")
+    return [by_key[k] for k in keys]
+
+
 def finished(out: Path) -> bool:
     config = out / "config.json"
     if not config.exists():
@@ -78,10 +94,15 @@ def main() -> int:
     parser.add_argument("--runs-dir", type=Path, required=True)
     parser.add_argument("--slots", type=int, default=2, help="runs at once (one per core pair of learner and simulation)")
     parser.add_argument("--song", choices=("nocturne", "clair_de_lune"), default=None, help="only this song's runs")
+    parser.add_argument("--runs", nargs="+", metavar="SONG/NAME", default=None,
+                        help="only these runs, taken in the order given (e.g. nocturne/residual_e2e)")
     args = parser.parse_args()
     if args.slots < 1:
         parser.error(f"--slots must be at least 1, got {args.slots}")
-    runs = [r for r in protocol() if args.song in (None, r.song)]
+    try:
+        runs = plan(args.song, args.runs)
+    except ValueError as e:
+        parser.error(str(e))
     args.runs_dir.mkdir(parents=True, exist_ok=True)
     running: Dict[str, subprocess.Popen] = {}
     failures: Dict[str, int] = {}

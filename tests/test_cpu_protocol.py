@@ -4,6 +4,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+
 from cantabile_core import cli, train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,3 +51,15 @@ def test_ready_and_finished(tmp_path):
     assert not cpu_protocol.finished(out)
     (out / "config.json").write_text(json.dumps({"steps": 275_000, "budget_steps": 275_000}))
     assert cpu_protocol.finished(out)
+
+
+def test_a_chosen_subset_runs_in_the_order_given():
+    keys = ["nocturne/robopianist", "nocturne/residual_e2e", "nocturne/e2e"]
+    assert [r.key for r in cpu_protocol.plan(keys=keys)] == keys
+    assert [r.key for r in cpu_protocol.plan("nocturne")] == [r.key for r in cpu_protocol.protocol() if r.song == "nocturne"]
+    with pytest.raises(ValueError, match=r"unknown run\(s\) nocturne/bogus; valid: nocturne/robopianist"):
+        cpu_protocol.plan(keys=["nocturne/e2e", "nocturne/bogus"])
+    with pytest.raises(ValueError, match="listed twice"):
+        cpu_protocol.plan(keys=["nocturne/e2e", "nocturne/e2e"])
+    with pytest.raises(ValueError, match=r"unknown run\(s\) nocturne/e2e"):  # not a run of --song
+        cpu_protocol.plan("clair_de_lune", ["nocturne/e2e"])
