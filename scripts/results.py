@@ -32,7 +32,7 @@ def shipped():
 
 
 def collect():
-    data = {"songs": {}}
+    data = {"songs": {}, "machine": platform.machine(), "python": platform.python_version()}
     for song_name, dirs in shipped().items():
         song = songs.load(song_name)
         rows = evaluation.evaluate(song, dirs, taus=C.TAU_TABLE)
@@ -81,6 +81,21 @@ def _f(v, d=3):
     return "n/a" if v is None else f"{v:.{d}f}"
 
 
+def velocity_verdict(rows):
+    """The method's comparison: residual-on-e2e against the RoboPianist-reward baseline on Velocity F1."""
+    by_method = {r["method"]: r for r in rows}
+    if "robopianist" not in by_method or "residual_e2e" not in by_method:
+        return None
+    res, rp = by_method["residual_e2e"], by_method["robopianist"]
+    full = all(r["train_steps"] >= r["budget_steps"] for r in (res, rp))
+    higher = "higher than" if res["velocity_f1"] > rp["velocity_f1"] else "not higher than"
+    when = "at the full cpu budget" if full else (
+        f"not yet the compute-matched test (residual {res['train_steps']:,} of {res['budget_steps']:,} steps, "
+        f"baseline {rp['train_steps']:,} of {rp['budget_steps']:,})")
+    return (f"Velocity F1 (tau 8) of the residual on e2e, {_f(res['velocity_f1'])} ({res['matched_onsets']} onsets matched), "
+            f"is {higher} the RoboPianist-reward baseline's, {_f(rp['velocity_f1'])} ({rp['matched_onsets']} matched): {when}.")
+
+
 def render(data) -> str:
     budget = train.PROTOCOLS["cpu"]
     lines = [
@@ -91,18 +106,22 @@ def render(data) -> str:
         "`cantabile eval --song SONG --checkpoints ... --tau 4 8 12 15`. `tests/test_results.py`",
         "re-runs it and checks the numbers below are reproduced exactly.",
         "",
-        f"Machine: {platform.machine()}, 2-core CPU VM, no GPU, Python {platform.python_version()}.",
+        f"Machine: {data['machine']}, 2-core CPU VM, no GPU, Python {data['python']}.",
         f"Protocol `cpu` budget: baselines {budget['baseline']:,} steps, base {budget['base']:,} + residual {budget['residual']:,}.",
         "",
     ]
     for song, block in data["songs"].items():
         rows = block["rows"]
         lines += [f"## {song}", "",
-                  "| method | steps trained / budget | seed | Note F1 | Onset F1 | Vel MAE | Vel F1 (tau 8) | Mel-L2 | Loudness corr |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+                  "| method | steps trained / budget | seed | Note F1 | Onset F1 | onsets matched / written | Vel MAE | Vel F1 (tau 8) | Mel-L2 | Loudness corr |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
             lines.append(f"| {r['method']} | {r['train_steps']:,} / {r['budget_steps']:,} | {r['seed']} | {_f(r['note_f1'])} | {_f(r['onset_f1'])} | "
-                         f"{_f(r['velocity_mae'], 2)} | {_f(r['velocity_f1'])} | {_f(r['mel_l2'], 1)} | {_f(r['loudness_corr'])} |")
+                         f"{r['matched_onsets']} / {r['score_onsets']} | {_f(r['velocity_mae'], 2)} | {_f(r['velocity_f1'])} | "
+                         f"{_f(r['mel_l2'], 1)} | {_f(r['loudness_corr'])} |")
+        verdict = velocity_verdict(rows)
+        if verdict:
+            lines += ["", verdict]
         if any(r["relative"] for r in rows):
             lines += ["", "Relative change against the RoboPianist-reward row:", "",
                       "| method | Note F1 | Onset F1 | Vel MAE | Vel F1 | Mel-L2 | Loudness corr |", "|---|---|---|---|---|---|---|"]

@@ -52,12 +52,22 @@ def test_eval_reproduces_results_exactly(song_name):
         assert again["rows"] == sweep["rows"]
 
 
-def test_fingering_curve_reproduces_from_the_shipped_metrics_log():
+def results_script():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("results_script", ROOT / "scripts" / "results.py")
     results = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(results)
+    return results
+
+
+def test_results_md_is_exactly_what_the_script_renders_from_its_numbers():
+    """No hand edits: every table and sentence is rendered from the embedded (and re-checked) numbers."""
+    assert results_script().render(embedded()) == (ROOT / "RESULTS.md").read_text()
+
+
+def test_fingering_curve_reproduces_from_the_shipped_metrics_log():
+    results = results_script()
     for song_name, block in embedded()["songs"].items():
         if block.get("fingering"):
             ot_dir = ROOT / "checkpoints" / song_name / "e2e_ot"
