@@ -42,6 +42,8 @@ def collect():
             row["budget_steps"] = config.get("budget_steps")
             row["protocol"] = config.get("protocol")
             row["device"] = config.get("device")
+            # a residual's compute includes its frozen base's training
+            row["base_steps"] = config["residual"]["base"].get("steps") if config.get("residual") else None
         sweeps = [evaluation.intensity_sweep(song, d) for d in dirs if checkpoints.load_checkpoint(d).config.get("intensity_randomization")]
         for sweep in sweeps:
             sweep["checkpoint"] = str(Path(sweep["checkpoint"]).relative_to(ROOT))
@@ -81,17 +83,29 @@ def _f(v, d=3):
     return "n/a" if v is None else f"{v:.{d}f}"
 
 
+def _steps(row) -> str:
+    """Steps trained against the budget; for a residual, its base's steps plus its own."""
+    if row.get("base_steps") is None:
+        return f"{row['train_steps']:,} / {row['budget_steps']:,}"
+    budget = train.PROTOCOLS[row["protocol"]]
+    return f"{row['base_steps']:,} + {row['train_steps']:,} / {budget['base']:,} + {row['budget_steps']:,}"
+
+
+def _full_budget(row) -> bool:
+    base_done = row.get("base_steps") is None or row["base_steps"] >= train.PROTOCOLS[row["protocol"]]["base"]
+    return base_done and row["train_steps"] >= row["budget_steps"]
+
+
 def velocity_verdict(rows):
     """The method's comparison: residual-on-e2e against the RoboPianist-reward baseline on Velocity F1."""
     by_method = {r["method"]: r for r in rows}
     if "robopianist" not in by_method or "residual_e2e" not in by_method:
         return None
     res, rp = by_method["residual_e2e"], by_method["robopianist"]
-    full = all(r["train_steps"] >= r["budget_steps"] for r in (res, rp))
+    full = _full_budget(res) and _full_budget(rp)
     higher = "higher than" if res["velocity_f1"] > rp["velocity_f1"] else "not higher than"
     when = "at the full cpu budget" if full else (
-        f"not yet the compute-matched test (residual {res['train_steps']:,} of {res['budget_steps']:,} steps, "
-        f"baseline {rp['train_steps']:,} of {rp['budget_steps']:,})")
+        f"not yet the compute-matched test (residual {_steps(res)} steps, baseline {_steps(rp)})")
     return (f"Velocity F1 (tau 8) of the residual on e2e, {_f(res['velocity_f1'])} ({res['matched_onsets']} onsets matched), "
             f"is {higher} the RoboPianist-reward baseline's, {_f(rp['velocity_f1'])} ({rp['matched_onsets']} matched): {when}.")
 
@@ -116,7 +130,7 @@ def render(data) -> str:
                   "| method | steps trained / budget | seed | Note F1 | Onset F1 | onsets matched / written | Vel MAE | Vel F1 (tau 8) | Mel-L2 | Loudness corr |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
-            lines.append(f"| {r['method']} | {r['train_steps']:,} / {r['budget_steps']:,} | {r['seed']} | {_f(r['note_f1'])} | {_f(r['onset_f1'])} | "
+            lines.append(f"| {r['method']} | {_steps(r)} | {r['seed']} | {_f(r['note_f1'])} | {_f(r['onset_f1'])} | "
                          f"{r['matched_onsets']} / {r['score_onsets']} | {_f(r['velocity_mae'], 2)} | {_f(r['velocity_f1'])} | "
                          f"{_f(r['mel_l2'], 1)} | {_f(r['loudness_corr'])} |")
         verdict = velocity_verdict(rows)
