@@ -36,15 +36,15 @@ def collect():
     for song_name, dirs in shipped().items():
         song = songs.load(song_name)
         rows = evaluation.evaluate(song, dirs, taus=C.TAU_TABLE)
-        for row, d in zip(rows, dirs):
-            config = checkpoints.load_checkpoint(d).config
+        configs = [checkpoints.load_checkpoint(d).config for d in dirs]
+        for row, d, config in zip(rows, dirs, configs):
             row["checkpoint"] = str(d.relative_to(ROOT))
             row["budget_steps"] = config.get("budget_steps")
             row["protocol"] = config.get("protocol")
             row["device"] = config.get("device")
             # a residual's compute includes its frozen base's training
             row["base_steps"] = config["residual"]["base"].get("steps") if config.get("residual") else None
-        sweeps = [evaluation.intensity_sweep(song, d) for d in dirs if checkpoints.load_checkpoint(d).config.get("intensity_randomization")]
+        sweeps = [evaluation.intensity_sweep(song, d) for d, config in zip(dirs, configs) if config.get("intensity_randomization")]
         for sweep in sweeps:
             sweep["checkpoint"] = str(Path(sweep["checkpoint"]).relative_to(ROOT))
         data["songs"][song_name] = {"rows": rows, "sweeps": sweeps, "fingering": fingering_comparison(dirs, rows)}
