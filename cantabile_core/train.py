@@ -710,15 +710,24 @@ class Trainer:
                 if p.is_alive():
                     p.terminate()
 
-    def _next_chunk(self, out_queue, procs, patience_s: float = 120.0):
-        """The workers' next transitions; None when a stop was requested meanwhile."""
-        deadline = time.monotonic() + patience_s
+    def _next_chunk(self, out_queue, procs, poll_s: float = 0.5, patience_polls: int = 240):
+        """The workers' next transitions; None when a stop was requested meanwhile.
+
+        Patience counts consecutive empty polls (240 x 0.5 s: two minutes of the learner's
+        own waiting), not wall-clock time: a run paused with SIGSTOP, or a machine that
+        slept, resumes with its clock far ahead, and must not take that for workers that
+        stopped responding.
+        """
+        empty_polls = 0
         while self._stop_signal is None:
             try:
-                return out_queue.get(timeout=0.5)
+                return out_queue.get(timeout=poll_s)
             except queue_lib.Empty:
+                if self._stop_signal is not None:
+                    break
+                empty_polls += 1
                 dead = [p.exitcode for p in procs if not p.is_alive()]
-                if len(dead) == len(procs) or time.monotonic() > deadline:
+                if len(dead) == len(procs) or empty_polls >= patience_polls:
                     raise RuntimeError(f"simulation workers stopped responding (exit codes {dead})")
         return None
 

@@ -5,7 +5,9 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
+import types
 from pathlib import Path
 
 import numpy as np
@@ -221,3 +223,47 @@ def test_workers_exit_when_the_learner_is_killed(tmp_path):
     if left:
         os.killpg(proc.pid, signal.SIGKILL)
     assert not left, f"processes left behind: {left}"
+
+
+def _wait_for_chunk(stop_signal=None):
+    """Trainer._next_chunk on a real multiprocessing queue, with one real (sleeping) worker."""
+    ctx = torch.multiprocessing.get_context("spawn")
+    out_queue, worker = ctx.Queue(), ctx.Process(target=time.sleep, args=(30,), daemon=True)
+    worker.start()
+    return out_queue, worker, types.SimpleNamespace(_stop_signal=stop_signal)
+
+
+def test_a_paused_run_does_not_take_the_pause_for_dead_workers(monkeypatch):
+    """After SIGSTOP/SIGCONT (or a machine's sleep) the clock jumps ahead by the pause; the
+    learner's patience counts its own empty polls, so the run goes on instead of failing
+    with 'simulation workers stopped responding'."""
+    out_queue, worker, waiting = _wait_for_chunk()
+    real, calls = time.monotonic, []
+
+    def clock():  # a 1000 s pause just after the wait began
+        calls.append(1)
+        return real() + (1000.0 if len(calls) > 1 else 0.0)
+
+    monkeypatch.setattr(time, "monotonic", clock)
+    threading.Timer(0.3, out_queue.put, args=(["transition"],)).start()
+    try:
+        assert train.Trainer._next_chunk(waiting, out_queue, [worker], poll_s=0.05, patience_polls=40) == ["transition"]
+    finally:
+        monkeypatch.undo()
+        worker.terminate()
+
+
+def test_waiting_for_workers_gives_up_on_silence_and_stops_on_request():
+    out_queue, worker, waiting = _wait_for_chunk()
+    try:
+        with pytest.raises(RuntimeError, match="stopped responding"):  # alive but silent
+            train.Trainer._next_chunk(waiting, out_queue, [worker], poll_s=0.02, patience_polls=5)
+        threading.Timer(0.1, setattr, args=(waiting, "_stop_signal", "SIGTERM")).start()
+        assert train.Trainer._next_chunk(waiting, out_queue, [worker], poll_s=0.02, patience_polls=10**6) is None
+        worker.terminate()
+        worker.join()
+        waiting._stop_signal = None
+        with pytest.raises(RuntimeError, match=r"exit codes \[-15\]"):  # every worker gone: at once
+            train.Trainer._next_chunk(waiting, out_queue, [worker], poll_s=0.02, patience_polls=10**6)
+    finally:
+        worker.terminate()
