@@ -25,13 +25,37 @@ def _positive(text: str) -> float:
     return value
 
 
+def positive_int(text: str) -> int:
+    """argparse type: a whole number of at least 1 (a count of runs, workers, jobs)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of at least 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def _load_song(name: str):
     from cantabile_core import songs
 
     try:
-        return songs.load(name)
+        song = songs.load(name)
     except songs.SongError as error:
         raise UsageError(str(error)) from None
+    if Path(name).is_file():  # an imported score: show what was read, as `cantabile songs` would
+        print("\n".join(_info_table([song.info()])), file=sys.stderr)
+    return song
+
+
+def _info_table(infos) -> List[str]:
+    lines = [f"{'name':<26}{'duration_s':>11}{'notes':>7}{'vel_mean':>10}{'vel_std':>9}  {'fingering':<10}source"]
+    for i in infos:
+        lines.append(
+            f"{i.name:<26}{i.duration_s:>11.2f}{i.notes:>7}{i.velocity_mean:>10.1f}{i.velocity_std:>9.1f}  "
+            f"{'yes' if i.has_fingering else 'no':<10}{i.source}"
+        )
+    return lines
 
 
 def cmd_songs(args) -> int:
@@ -49,13 +73,7 @@ def cmd_songs(args) -> int:
     if args.json:
         print(json.dumps([i.to_dict() for i in infos], indent=2))
         return 0
-    header = f"{'name':<26}{'duration_s':>11}{'notes':>7}{'vel_mean':>10}{'vel_std':>9}  {'fingering':<10}source"
-    print(header)
-    for i in infos:
-        print(
-            f"{i.name:<26}{i.duration_s:>11.2f}{i.notes:>7}{i.velocity_mean:>10.1f}{i.velocity_std:>9.1f}  "
-            f"{'yes' if i.has_fingering else 'no':<10}{i.source}"
-        )
+    print("\n".join(_info_table(infos)))
     return 0
 
 
@@ -82,33 +100,27 @@ def cmd_score_metrics(args) -> int:
     return 0
 
 
-def _policy(args, env):
-    from cantabile_core import rollout
-
-    if getattr(args, "checkpoint", None):
-        from cantabile_core import checkpoints
-
-        try:
-            return checkpoints.load_policy(args.checkpoint, env)
-        except checkpoints.CheckpointError as error:
-            raise UsageError(str(error)) from None
-    if args.policy == "zero":
-        return rollout.zero_policy(env)
-    return rollout.random_policy(env, args.seed)
-
-
 def cmd_rollout(args) -> int:
-    from cantabile_core import env as env_lib, rollout
+    from cantabile_core import env as env_lib, evaluation, rollout
 
     song = _load_song(args.song)
-    if not song.has_fingering:
-        print(f"note: {song.name} carries no fingering labels; the label-based fingering reward is disabled for it "
-              "and fingering is discovered by optimal transport instead", file=sys.stderr)
-    try:
-        env = env_lib.CantabileEnv(song, env_lib.TaskConfig(intensity=args.intensity), seed=args.seed)
-    except ValueError as error:
-        raise UsageError(str(error)) from None
-    result = rollout.rollout(env, _policy(args, env), seed=args.seed)
+    if args.checkpoint is not None:
+        # The policy plays in the task it trained in (fingering mode included), on one
+        # thread: the same rollout `cantabile eval` scores.
+        try:
+            result, _ = evaluation.checkpoint_rollout(song, evaluation.load(args.checkpoint), args.intensity, args.seed)
+        except evaluation.EvalError as error:
+            raise UsageError(str(error)) from None
+    else:
+        if not song.has_fingering:
+            print(f"note: {song.name} carries no fingering labels; the label-based fingering reward is disabled for it "
+                  "and fingering is discovered by optimal transport instead", file=sys.stderr)
+        try:
+            env = env_lib.CantabileEnv(song, env_lib.TaskConfig(intensity=args.intensity), seed=args.seed)
+        except ValueError as error:
+            raise UsageError(str(error)) from None
+        policy = rollout.zero_policy(env) if args.policy == "zero" else rollout.random_policy(env, args.seed)
+        result = rollout.rollout(env, policy, seed=args.seed)
     scores = rollout.write_rollout(result, args.out, args.tau)
     print(f"wrote {args.out}/performance.mid, reference.mid, performance.wav, reference.wav, metrics.json")
     _print_metrics(scores, False)
@@ -135,10 +147,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("rollout", help="play one deterministic episode and write MIDI, WAV and metrics")
     p.add_argument("--song", required=True, help="song name (see `cantabile songs`) or a .mid path")
-    p.add_argument("--policy", choices=("zero", "random"), default="zero")
-    p.add_argument("--checkpoint", type=Path, default=None, help="a trained checkpoint directory")
+    p.add_argument("--policy", choices=("zero", "random"), default="zero", help="untrained policy, without --checkpoint")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="a trained checkpoint directory: its deterministic policy, in the task it trained in")
     p.add_argument("--intensity", type=_positive, default=C.INTENSITY_DEFAULT)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="initial state (and the random policy); 0 is what `cantabile eval` plays")
     p.add_argument("--tau", type=_positive, default=C.VELOCITY_F1_TOLERANCE)
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=cmd_rollout)

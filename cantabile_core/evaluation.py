@@ -6,7 +6,7 @@ method is `robopianist` (the RoboPianist-reward baseline), when there is one.
 """
 
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -29,8 +29,25 @@ def method_label(config: dict) -> str:
     return label + ("_ot" if "labels hidden" in str(config.get("fingering", "")) else "")
 
 
-def _env_for(song, config: dict, intensity: float) -> CantabileEnv:
-    return CantabileEnv(song, checkpoints.task_config(config, intensity), seed=0)
+def checkpoint_env(song, ckpt: checkpoints.Checkpoint, intensity: float = 1.0, seed: int = 0) -> CantabileEnv:
+    """The task a checkpoint's policy plays in (its fingering mode, its look-ahead, ...) on
+    `song` at intensity c; EvalError when the song cannot host it."""
+    try:
+        return CantabileEnv(song, checkpoints.task_config(ckpt.config, intensity), seed=seed)
+    except ValueError as error:
+        raise EvalError(f"{ckpt.path} cannot play {song.name}: {error}") from None
+
+
+def checkpoint_rollout(song, ckpt: checkpoints.Checkpoint, intensity: float = 1.0,
+                       seed: int = 0) -> Tuple[rollout.RolloutResult, CantabileEnv]:
+    """One deterministic rollout of a checkpoint; at seed 0, exactly the one `cantabile eval` scores."""
+    env = checkpoint_env(song, ckpt, intensity, seed)
+    try:
+        policy = checkpoints.load_policy(ckpt, env)
+    except checkpoints.CheckpointError as error:
+        raise EvalError(str(error)) from None
+    with _one_thread():
+        return rollout.rollout(env, policy, seed=seed), env
 
 
 class _one_thread:
@@ -49,19 +66,16 @@ class _one_thread:
         torch.set_num_threads(self.before)
 
 
-def evaluate_one(song, checkpoint: Path, intensity: float = 1.0, taus: Optional[Sequence[float]] = None) -> Dict:
-    with _one_thread():
-        return _evaluate_one(song, checkpoint, intensity, taus)
-
-
-def _evaluate_one(song, checkpoint: Path, intensity: float, taus: Optional[Sequence[float]]) -> Dict:
+def load(checkpoint: Path) -> checkpoints.Checkpoint:
     try:
-        ckpt = checkpoints.load_checkpoint(checkpoint)
-        env = _env_for(song, ckpt.config, intensity)
-        policy = checkpoints.load_policy(ckpt, env)
+        return checkpoints.load_checkpoint(checkpoint)
     except checkpoints.CheckpointError as error:
         raise EvalError(str(error)) from None
-    result = rollout.rollout(env, policy, seed=0)
+
+
+def evaluate_one(song, checkpoint: Path, intensity: float = 1.0, taus: Optional[Sequence[float]] = None) -> Dict:
+    ckpt = load(checkpoint)
+    result, _ = checkpoint_rollout(song, ckpt, intensity)
     row = {"checkpoint": str(checkpoint), "method": method_label(ckpt.config), "train_steps": ckpt.config["steps"],
            "seed": ckpt.config["seed"], **result.metrics()}  # metrics' "steps" is the episode length
     if taus:
@@ -112,14 +126,8 @@ def format_table(rows: List[Dict], taus=None) -> str:
 
 def intensity_sweep(song, checkpoint: Path, levels: Sequence[float] = SWEEP) -> Dict:
     """Achieved intensity (mean realised / mean written velocity over matched onsets) per c."""
-    try:
-        ckpt = checkpoints.load_checkpoint(checkpoint)
-    except checkpoints.CheckpointError as error:
-        raise EvalError(str(error)) from None
-    rows = []
-    with _one_thread():
-        for c in levels:
-            rows.append(_sweep_level(song, ckpt, float(c)))
+    ckpt = load(checkpoint)
+    rows = [_sweep_level(song, ckpt, float(c)) for c in levels]
     pairs = [(r["commanded"], r["achieved"]) for r in rows if r["achieved"] is not None]
     slope = float(np.polyfit(*zip(*pairs), 1)[0]) if len(pairs) >= 2 else None
     return {"checkpoint": str(checkpoint), "song": song.name, "rows": rows, "slope": slope}
@@ -127,8 +135,7 @@ def intensity_sweep(song, checkpoint: Path, levels: Sequence[float] = SWEEP) -> 
 
 def _sweep_level(song, ckpt, c: float) -> Dict:
     """One rollout at commanded intensity c; achieved = mean realised / mean written velocity."""
-    env = _env_for(song, ckpt.config, c)
-    result = rollout.rollout(env, checkpoints.load_policy(ckpt, env), seed=0)
+    result, env = checkpoint_rollout(song, ckpt, c)
     onset_velocity = env.task.targets.onset_velocity
     ref = metrics.onsets_of(metrics.notes_of(result.reference_midi()))
     perf = metrics.onsets_of(metrics.notes_of(result.performance_midi()))

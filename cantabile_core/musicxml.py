@@ -19,18 +19,33 @@ onto the steps below.
   staff, when every note has one; otherwise fingering is discovered (`fingering.py`).
 """
 
+import re
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 from note_seq.protobuf import music_pb2
 from robopianist.music import midi_file
 
 from cantabile_core import constants as C
-from cantabile_core.songs import DYNAMIC_LEVELS, Song, SongError, dynamics_curve
+from cantabile_core.songs import DYNAMIC_LEVELS, MAX_KEYS_AT_ONCE, Song, SongError, check_playable, dynamics_curve
 
 SUFFIXES = (".musicxml", ".xml", ".mxl")
-MAX_SIMULTANEOUS = 10
 MAX_PER_HAND = 5
+
+
+def _finger_number(marking) -> Optional[int]:
+    """A `<fingering>` marking as the finger that strikes the key: its first digit 1-5
+    ("4-3", a substitution, is struck with 4); None for anything else."""
+    match = re.search(r"[1-5]", str(marking))
+    return int(match.group()) if match else None
+
+
+def _transposition(low: int, high: int) -> int:
+    """The shift nearest 0, in whole octaves where one fits, that brings low..high onto the keys."""
+    shifts = range(C.MIN_MIDI_PITCH - low, C.MAX_MIDI_PITCH - high + 1)
+    octaves = [d for d in shifts if d % 12 == 0]
+    return min(octaves or shifts, key=abs)
 
 
 def _parse(path: Path):
@@ -123,7 +138,7 @@ def load_musicxml(path: Path) -> Song:
         hand = 0 if index == 0 else 1
         for element in staff.flatten().stripTies().notes:
             offset, length = float(element.offset), float(element.quarterLength)
-            fingers = [a.fingerNumber for a in element.articulations if isinstance(a, articulations.Fingering)]
+            fingers = [_finger_number(a.fingerNumber) for a in element.articulations if isinstance(a, articulations.Fingering)]
             pitches = [element.pitch] if isinstance(element, m21note.Note) else list(element.pitches)
             velocity = element.volume.velocity or DYNAMIC_LEVELS["mf"]
             for i, pitch in enumerate(pitches):
@@ -138,13 +153,15 @@ def load_musicxml(path: Path) -> Song:
     labelled = fingered == len(events)  # partial labels cannot drive the label-based reward
     seq = music_pb2.NoteSequence()
     seq.sequence_metadata.title = path.stem
-    for start, end, pitch, finger, hand, velocity in sorted(events):
-        part = int(finger) - 1 + 5 * hand if labelled and 1 <= int(finger) <= 5 else 0
+    for start, end, pitch, finger, hand, velocity in sorted(events, key=lambda e: e[:3]):
+        part = finger - 1 + 5 * hand if labelled else 0
         seq.notes.add(pitch=pitch, start_time=start, end_time=end, velocity=int(velocity), part=part)
     seq.total_time = max(n.end_time for n in seq.notes)
+    midi = midi_file.MidiFile(seq=seq)
+    check_playable(midi, path.name)
     source = f"MusicXML file {path}" + ("" if labelled else
                                          f" (fingering on {fingered} of {len(events)} notes: discovered by optimal transport)")
-    return Song(path.stem, midi_file.MidiFile(seq=seq), source)
+    return Song(path.stem, midi, source)
 
 
 def _check(events, path: Path) -> None:
@@ -154,7 +171,7 @@ def _check(events, path: Path) -> None:
         span = high - low
         if span > C.MAX_MIDI_PITCH - C.MIN_MIDI_PITCH:
             raise SongError(f"{path.name} spans MIDI {low}..{high}, wider than the 88 keys ({C.MIN_MIDI_PITCH}..{C.MAX_MIDI_PITCH})")
-        shift = 12 * int(np.ceil((C.MIN_MIDI_PITCH - low) / 12)) if low < C.MIN_MIDI_PITCH else -12 * int(np.ceil((high - C.MAX_MIDI_PITCH) / 12))
+        shift = _transposition(low, high)
         raise SongError(
             f"{path.name} has notes outside the 88 keys (MIDI {low}..{high}; the piano has "
             f"{C.MIN_MIDI_PITCH}..{C.MAX_MIDI_PITCH}); transpose it by {shift:+d} semitones"
@@ -162,8 +179,8 @@ def _check(events, path: Path) -> None:
     boundaries = sorted({e[0] for e in events})
     for t in boundaries:
         sounding = [e for e in events if e[0] <= t + 1e-9 and e[1] > t + 1e-9]
-        if len(sounding) > MAX_SIMULTANEOUS:
-            raise SongError(f"{path.name} has {len(sounding)} simultaneous notes at {t:.2f} s; two hands play at most {MAX_SIMULTANEOUS}")
+        if len(sounding) > MAX_KEYS_AT_ONCE:
+            raise SongError(f"{path.name} has {len(sounding)} simultaneous notes at {t:.2f} s; two hands play at most {MAX_KEYS_AT_ONCE}")
         for hand in (0, 1):
             if sum(1 for e in sounding if e[4] == hand) > MAX_PER_HAND:
                 raise SongError(f"{path.name} has more than {MAX_PER_HAND} simultaneous notes in the "

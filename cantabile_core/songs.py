@@ -214,7 +214,26 @@ def load_midi_path(path: Path) -> Song:
             f"{path.name} has pitches {out_of_range} outside the 88 keys "
             f"(MIDI {C.MIN_MIDI_PITCH}..{C.MAX_MIDI_PITCH}); transpose it"
         )
-    return Song(path.stem, midi_file.MidiFile(seq=seq), f"MIDI file {path}")
+    midi = midi_file.MidiFile(seq=seq)
+    check_playable(midi, path.name)
+    return Song(path.stem, midi, f"MIDI file {path}")
+
+
+MAX_KEYS_AT_ONCE = 10  # two hands, five fingertips each
+
+
+def check_playable(midi: midi_file.MidiFile, name: str) -> None:
+    """Refuses a song that needs more keys down at one control step than there are
+    fingertips, on the task's own 20 Hz grid (two notes that touch in seconds can share a
+    step there), instead of failing mid-episode when the keys are assigned to fingers."""
+    trajectory = midi_file.NoteTrajectory.from_midi(midi, C.CONTROL_TIMESTEP)
+    for step, notes in enumerate(trajectory.notes):
+        keys = {note.key for note in notes}
+        if len(keys) > MAX_KEYS_AT_ONCE:
+            raise SongError(
+                f"{name} needs {len(keys)} keys down at once at {step * C.CONTROL_TIMESTEP:.2f} s; "
+                f"two hands play at most {MAX_KEYS_AT_ONCE}"
+            )
 
 
 # --- PIG -----------------------------------------------------------------------------

@@ -5,22 +5,22 @@ from pathlib import Path
 
 
 def add_commands(sub) -> None:
-    from cantabile_core import sweep
+    from cantabile_core import cli, sweep
 
     p = sub.add_parser("sweep", help="train songs x methods x seeds (compute-matched), locally or on Ray")
     group = p.add_mutually_exclusive_group(required=True)
     group.add_argument("--songs", nargs="+")
     group.add_argument("--expressive", action="store_true", help="every song of the Expressive subset of PIG")
     p.add_argument("--methods", nargs="+", default=list(sweep.METHODS), choices=sweep.METHODS)
-    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--seeds", type=cli.positive_int, default=1)
     p.add_argument("--protocol", choices=("cpu", "paper"), default="cpu")
     p.add_argument("--steps", type=int, default=None, help="override the baseline budget (residuals get 3/11 of it)")
     p.add_argument("--warmup", type=int, default=None, help="passed to every run")
-    p.add_argument("--run-workers", type=int, default=None, help="simulation workers inside each run (train --workers)")
+    p.add_argument("--run-workers", type=cli.positive_int, default=None, help="simulation workers inside each run (train --workers)")
     p.add_argument("--backend", choices=("local", "ray"), default="local")
     p.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray instance)")
-    p.add_argument("--workers", type=int, default=1, help="local backend: runs at once")
-    p.add_argument("--cpus-per-run", type=int, default=2, help="ray backend: CPUs each run declares")
+    p.add_argument("--workers", type=cli.positive_int, default=1, help="local backend: runs at once")
+    p.add_argument("--cpus-per-run", type=cli.positive_int, default=2, help="ray backend: CPUs each run declares")
     p.add_argument("--gpus-per-run", type=float, default=0.0, help="ray backend: GPUs each run declares")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=cmd_sweep)

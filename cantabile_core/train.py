@@ -121,6 +121,9 @@ class TrainConfig:
             raise TrainError(f"--utd must be at least 1, got {self.utd}")
         if self.workers < 1:
             raise TrainError(f"--workers must be at least 1, got {self.workers}")
+        for option, value in (("--eval-every", self.eval_every), ("--checkpoint-every", self.checkpoint_every)):
+            if value < 1:
+                raise TrainError(f"{option} must be a positive number of steps, got {value}")
         if self.save_every_s < 0:
             raise TrainError(f"--save-every-minutes must be 0 (off) or positive, got {self.save_every_s / 60:g}")
         if self.compile not in ("auto", "on", "off"):
@@ -396,7 +399,7 @@ class Trainer:
         self.last_losses: Dict[str, float] = {}
         self.last_return: Optional[float] = None
         self._prefetch: Optional["_Prefetcher"] = None
-        self.learner_wait_s = 0.0  # time the learner sat idle waiting for simulation
+        self.resumed_from: Optional[int] = None
         self.base_at = int(round(config.steps * BASE_FRACTION)) if config.method != "residual" else None
         from cantabile_core.replay import ReplayBuffer
 
@@ -493,10 +496,10 @@ class Trainer:
 
         state = json.loads((state_dir / "state.json").read_text())
         previous = state["config"]
-        for key in ("song", "method", "seed", "intensity_randomization"):
-            if previous[key] != getattr(self.config, key):
+        for key, before, now in _run_identity(previous, self.config):
+            if before != now:
                 raise TrainError(
-                    f"{self.out} holds a run with {key}={previous[key]!r}, not {getattr(self.config, key)!r}; "
+                    f"{self.out} holds a run with {key}={before!r}, not {now!r}; "
                     "use another --out or the same settings to resume"
                 )
         tensors = load_file(str(state_dir / "learner.safetensors"))
@@ -603,6 +606,8 @@ class Trainer:
         self._start_steps = self.steps
         self._stop_signal: Optional[str] = None
         previous_handlers = self._install_stop_handlers()
+        if self.resumed_from is not None:
+            print(f"resuming {self.out} at step {self.resumed_from:,} of {cfg.steps:,}", flush=True)
         bar = None
         if cfg.progress:
             from tqdm import tqdm
@@ -675,12 +680,9 @@ class Trainer:
         updates_since_sync = 0
         try:
             while self._running():
-                waited = time.perf_counter()
                 chunk = self._next_chunk(out_queue, procs)
                 if chunk is None:  # asked to stop while waiting
                     break
-                if self._learning_started():
-                    self.learner_wait_s += time.perf_counter() - waited
                 if isinstance(chunk, dict):
                     raise RuntimeError(chunk["error"])
                 for tr in chunk:
@@ -737,6 +739,23 @@ class Trainer:
         if self.steps < warmup:
             return warmup + LEAD_STEPS
         return max(self.steps, warmup + self.learner.updates // self.config.utd) + LEAD_STEPS
+
+
+_IDENTITY = ("song", "method", "seed", "intensity_randomization", "hide_fingering", "fingering")
+_RESIDUAL_IDENTITY = ("base", "residual_alpha", "residual_mask")
+
+
+def _run_identity(saved: dict, config: TrainConfig):
+    """(setting, saved value, requested value) for what defines a run: resuming with any
+    of them changed would go on training a different run in the same directory. Settings
+    a state saved before they existed take their defaults."""
+    defaults = TrainConfig(song="", method="e2e", out=Path("."))
+    keys = _IDENTITY + (_RESIDUAL_IDENTITY if config.method == "residual" else ())
+    for key in keys:
+        before, now = saved.get(key, getattr(defaults, key)), getattr(config, key)
+        if key == "base":
+            before, now = (str(Path(p).resolve()) if p else None for p in (before, now))
+        yield key, before, now
 
 
 class _Prefetcher:

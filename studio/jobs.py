@@ -10,6 +10,7 @@ loadable.
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -24,6 +25,7 @@ from cantabile_core.performance import atomic_write_bytes
 from cantabile_core.train import METHODS
 
 TERMINAL = ("done", "failed", "cancelled")
+JOB_ID = re.compile(r"\d{8}-\d{6}-[0-9a-f]{4}")  # what `submit` generates: the only names a request may reach
 MAX_STEPS = 11_000_000
 
 
@@ -71,6 +73,9 @@ class JobManager:
     # Records.
 
     def _path(self, job_id: str) -> Path:
+        """A job's record; JobError for an id `submit` could not have made (so '..' never reaches a path)."""
+        if not JOB_ID.fullmatch(job_id):
+            raise JobError(f"no job {job_id!r}")
         return self.dir / job_id / "job.json"
 
     def _write(self, job: Dict) -> None:
@@ -136,7 +141,7 @@ class JobManager:
         return jobs
 
     def get(self, job_id: str) -> Dict:
-        if not self._path(job_id).is_file() or "/" in job_id or job_id.startswith("."):
+        if not self._path(job_id).is_file():
             raise JobError(f"no job {job_id!r}")
         job = self._summary(self._read(job_id))
         rows = checkpoints.read_metrics(self.dir / job_id / "run")
@@ -246,8 +251,12 @@ class JobManager:
                     job = self._read(job_id)
                     if job["status"] == "cancelled":
                         continue
-                    if rc == 0:
+                    if rc == 0 and self._finished(job):
                         job.update(status="done", finished=time.time(), returncode=rc)
+                    elif rc == 0:  # a trainer sent SIGTERM/SIGINT from outside saves and exits 0 short of its budget
+                        job.update(status="failed", finished=time.time(), returncode=rc,
+                                   error=f"the trainer was stopped before its {job['steps']:,} steps; its last checkpoint is kept",
+                                   log_tail=tail(self.dir / job_id / "train.log"))
                     else:
                         job.update(status="failed", finished=time.time(), returncode=rc,
                                    error=f"the trainer exited with code {rc}", log_tail=tail(self.dir / job_id / "train.log"))

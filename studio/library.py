@@ -97,9 +97,10 @@ class Library:
         path.write_bytes(data)
         try:
             songs.load(str(path))
-        except songs.SongError as error:
+        except Exception as error:  # SongError, or whatever a reader raised on a file it could not make sense of
             path.unlink()
-            raise LibraryError(str(error).replace(str(path), filename).replace(path.name, filename)) from None
+            message = str(error) if isinstance(error, songs.SongError) else f"{path.name} could not be read: {error}"
+            raise LibraryError(message.replace(str(path), filename).replace(path.name, filename)) from None
         return f"upload:{stem}"
 
     # Policies.

@@ -20,6 +20,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from pydantic import BaseModel
 
 from cantabile_core import audio, checkpoints, performance as perf_io, songs
+from cantabile_core.cli import positive_int
 from cantabile_core.train import METHODS
 
 from studio.jobs import JobError, JobManager
@@ -290,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--viser-port", type=int, default=None, help="port of the 3D scene (default: a free one)")
     p.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, help="uploads and training jobs")
-    p.add_argument("--max-jobs", type=int, default=1, help="training jobs that may run at once")
+    p.add_argument("--max-jobs", type=positive_int, default=1, help="training jobs that may run at once")
     return p
 
 

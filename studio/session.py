@@ -9,6 +9,7 @@ look-ahead the policy sees and in the targets the piano roll and the metrics use
 
 import threading
 import time
+import traceback
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional
 
@@ -59,6 +60,7 @@ class LiveSession:
         self.speed = speed
         self.playing = True
         self.finished = False
+        self.error: Optional[str] = None  # why the loop stopped, when a step raised
         self.generation = 0  # bumps on restart, so the page can drop stale marks
         self.timing = Timing()
         self._pending_intensity: Optional[float] = None
@@ -81,6 +83,7 @@ class LiveSession:
             self.onsets: List[Onset] = []
             self.key_states: List[np.ndarray] = []
             self.finished = False
+            self.error = None
             self.generation += 1
             if self.scene is not None:
                 self.scene.update(np.zeros(C.NUM_KEYS, dtype=bool), self.env.physics)
@@ -138,7 +141,13 @@ class LiveSession:
                 next_tick = time.perf_counter()
                 continue
             begin = time.perf_counter()
-            finished_now = self.advance()
+            try:
+                finished_now = self.advance()
+            except Exception as error:  # say so on the page instead of a silently dead thread
+                traceback.print_exc()
+                self.error = f"the performance stopped at step {self.step}: {type(error).__name__}: {error}"
+                self.playing = False
+                continue
             self.timing.busy_s += time.perf_counter() - begin
             if finished_now:
                 for callback in self._on_finish:
@@ -223,6 +232,7 @@ class LiveSession:
             "song": self.song.name, "policy": self.policy_entry.id, "policy_label": self.policy_entry.label,
             "has_policy": self.policy_entry.id != NO_POLICY.id, "step": self.step,
             "steps": self.env.steps_per_episode, "playing": self.playing, "finished": self.finished,
+            "error": self.error,
             "speed": self.speed, "intensity": self.intensity, "generation": self.generation,
             "dt": C.CONTROL_TIMESTEP,
         }

@@ -106,3 +106,44 @@ def test_midi_without_fingering_says_so(tmp_path):
     r = cantabile("rollout", "--song", path, "--out", tmp_path / "o")
     assert r.returncode == 0, r.stderr
     assert "fingering reward is disabled" in r.stderr and "optimal transport" in r.stderr
+
+
+def _midi(path, notes):
+    import pretty_midi
+
+    pm = pretty_midi.PrettyMIDI()
+    inst = pretty_midi.Instrument(0)
+    inst.notes += [pretty_midi.Note(velocity=70, pitch=p, start=s, end=e) for p, s, e in notes]
+    pm.instruments.append(inst)
+    pm.write(str(path))
+    return path
+
+
+def test_midi_with_more_keys_at_once_than_fingers(tmp_path):
+    """Refused on loading, with where and how many, instead of failing mid-episode."""
+    chord = _midi(tmp_path / "chord11.mid", [(60, 0.0, 0.4)] + [(48 + 2 * i, 0.5, 1.0) for i in range(11)])
+    r = cantabile("rollout", "--song", chord, "--out", tmp_path / "o")
+    assert r.returncode == 2, r.stderr
+    assert "needs 11 keys down at once at 0.50 s; two hands play at most 10" in r.stderr and "Traceback" not in r.stderr
+    ten = _midi(tmp_path / "chord10.mid", [(48 + 2 * i, 0.0, 0.3) for i in range(10)])
+    assert cantabile("rollout", "--song", ten, "--out", tmp_path / "o10").returncode == 0
+
+
+def test_an_imported_file_prints_its_song_info(tmp_path):
+    path = _midi(tmp_path / "melody.mid", [(60 + i, 0.25 * i, 0.25 * i + 0.2) for i in range(4)])
+    r = cantabile("rollout", "--song", path, "--out", tmp_path / "o")
+    assert r.returncode == 0, r.stderr
+    lines = r.stderr.splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("name "))
+    header, row = lines[at : at + 2]
+    assert header.split()[:4] == ["name", "duration_s", "notes", "vel_mean"]
+    assert row.split()[:6] == ["melody", "0.95", "4", "70.0", "0.0", "no"]
+    bundled = cantabile("rollout", "--song", "twinkle", "--out", tmp_path / "t")
+    assert "duration_s" not in bundled.stderr  # only imported files, not a bundled name
+
+
+def test_eval_of_a_labelled_policy_on_a_song_without_labels(tmp_path):
+    melody = _midi(tmp_path / "melody.mid", [(60 + i, 0.25 * i, 0.25 * i + 0.2) for i in range(4)])
+    r = cantabile("eval", "--song", melody, "--checkpoints", "checkpoints/nocturne/e2e")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "checkpoints/nocturne/e2e cannot play melody" in r.stderr and "carries no fingering" in r.stderr

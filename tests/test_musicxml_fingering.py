@@ -75,6 +75,14 @@ def test_dynamics_hairpin_repeat_and_fingering(tmp_path):
     assert song.has_fingering
 
 
+def test_substitution_fingering_is_the_finger_that_strikes(tmp_path):
+    """'4-3' (strike with 4, change to 3 while holding) is not a number; it is finger 4."""
+    m1 = ATTRS + TEMPO + note("C", 5, finger="4-3") + note("E", 5, finger=2) + note("G", 5, finger=3) + note("C", 6, finger=5)
+    song = load_musicxml(write(tmp_path, score([m1])))
+    assert song.has_fingering
+    assert [n.part for n in sorted(song.midi.seq.notes, key=lambda n: n.start_time)] == [3, 1, 2, 4]
+
+
 def test_partial_fingering_falls_back_to_discovery(tmp_path):
     m1 = ATTRS + TEMPO + direction("<dynamics><mf/></dynamics>") + note("C", 5, finger=1) + note("E", 5) + note("G", 5) + note("C", 6)
     song = load_musicxml(write(tmp_path, score([m1])))
@@ -96,6 +104,14 @@ def test_bad_scores(tmp_path):
                                                   [("D", 4), ("E", 4), ("F", 4), ("G", 4), ("A", 4)])
     with pytest.raises(songs.SongError, match="more than 5 simultaneous notes in the right hand"):
         load_musicxml(write(tmp_path, score([cluster]), "cluster.musicxml"))
+    # a score too wide to transpose by octaves: the shift named must bring both ends onto the keys
+    wide = ATTRS + note("C", 9) + note("G", 0, chord=True)  # MIDI 120 and 19 (A0 is 21, C8 108)
+    with pytest.raises(songs.SongError, match="wider than the 88 keys|transpose it by"):
+        load_musicxml(write(tmp_path, score([wide]), "wide.musicxml"))
+    from cantabile_core.musicxml import _transposition
+
+    assert _transposition(19, 103) == 2  # no octave fits; +12 would give 31..115
+    assert _transposition(110, 120) == -12 and _transposition(10, 40) == 12
     corrupt = write(tmp_path, "<score-partwise><part id='P1'><measure", "corrupt.musicxml")
     with pytest.raises(songs.SongError, match="not a readable MusicXML file"):
         load_musicxml(corrupt)

@@ -76,7 +76,7 @@ def _random_batch(obs_dim, act_dim, sparse, batch=64, seed=0):
     return sac.Batch(t(obs), t(rng.uniform(-1, 1, (batch, act_dim))), t(rng.normal(size=batch)), torch.full((batch,), 0.8), t(nxt))
 
 
-@pytest.mark.parametrize("bf16,compiled", [(False, False), (True, False), (False, True)])
+@pytest.mark.parametrize("bf16,compiled", [(False, False), (True, False), (False, True), (True, True)])
 def test_fast_learner_matches_plain(bf16, compiled):
     obs_dim, act_dim, sparse = 40, 5, list(range(0, 30))
     fast = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim),

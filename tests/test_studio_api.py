@@ -13,7 +13,7 @@ import pretty_midi
 import pytest
 from fastapi.testclient import TestClient
 
-from studio.jobs import JobManager
+from studio.jobs import JobError, JobManager
 from studio.server import Studio, create_app
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -132,11 +132,28 @@ def test_job_input_is_validated(client):
     assert r.status_code == 422 and "base" in r.json()["error"]
     r = client.post("/api/jobs", json={"method": "residual", "steps": 10, "base": "none"})
     assert r.status_code == 422
-    assert client.get("/api/jobs/does-not-exist").status_code == 404
-    assert client.post("/api/jobs/does-not-exist/cancel").status_code == 404
+    for job_id in ("does-not-exist", "%2e%2e", "%2E%2E", "20261215-000000-abcd"):
+        assert client.get(f"/api/jobs/{job_id}").status_code == 404, job_id
+        assert client.post(f"/api/jobs/{job_id}/cancel").status_code == 404, job_id
 
 
-def test_a_killed_job_shows_as_failed_and_survives_a_restart(tmp_path):
+def test_job_ids_never_reach_a_path_they_could_not_name(tmp_path):
+    """The router hands '..' through as a job id ('/api/jobs/%2e%2e'): the manager itself
+    must refuse it, or `..` would name the jobs directory's parent."""
+    jobs = JobManager(tmp_path / "data" / "jobs", max_running=1, poll_s=0.2)
+    (tmp_path / "data" / "job.json").write_text('{"id": "..", "status": "running", "pid": null}')
+    try:
+        for job_id in ("..", ".", "../jobs", "x/../.."):
+            with pytest.raises(JobError, match="no job"):
+                jobs.get(job_id)
+            with pytest.raises(JobError, match="no job"):
+                jobs.cancel(job_id)
+        assert json.loads((tmp_path / "data" / "job.json").read_text())["status"] == "running"  # untouched
+    finally:
+        jobs.close()
+
+
+def test_a_killed_or_stopped_job_shows_as_failed_and_survives_a_restart(tmp_path):
     jobs = JobManager(tmp_path / "jobs", max_running=1, poll_s=0.2)
     first = jobs.submit("twinkle", "e2e", 100_000, song_arg="twinkle")
     second = jobs.submit("twinkle", "e2e", 50, song_arg="twinkle")
@@ -155,9 +172,22 @@ def test_a_killed_job_shows_as_failed_and_survives_a_restart(tmp_path):
         time.sleep(0.2)
     assert jobs.get(second["id"])["status"] in ("running", "done")
     jobs.cancel(second["id"]) if jobs.get(second["id"])["status"] == "running" else None
+    # SIGTERM from outside: the trainer saves and exits 0 short of its budget, which is not "done"
+    third = jobs.submit("twinkle", "e2e", 100_000, song_arg="twinkle")
+    metrics = tmp_path / "jobs" / third["id"] / "run" / "metrics.jsonl"
+    deadline = time.time() + 120
+    while not (metrics.exists() and metrics.read_text().strip()) and time.time() < deadline:
+        time.sleep(0.2)
+    os.killpg(jobs.get(third["id"])["pid"], signal.SIGTERM)
+    deadline = time.time() + 60
+    while jobs.get(third["id"])["status"] == "running" and time.time() < deadline:
+        time.sleep(0.2)
+    stopped = jobs.get(third["id"])
+    assert stopped["status"] == "failed" and stopped["returncode"] == 0, stopped
+    assert "stopped before its 100,000 steps" in stopped["error"] and "SIGTERM" in stopped["log_tail"]
     jobs.close()
     again = JobManager(tmp_path / "jobs")
-    assert {j["id"] for j in again.list()} == {first["id"], second["id"]}
+    assert {j["id"] for j in again.list()} == {first["id"], second["id"], third["id"]}
     again.close()
 
 

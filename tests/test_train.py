@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from cantabile_core import checkpoints, residual, sac, train
+from cantabile_core import checkpoints, residual, rollout, sac, train
 from cantabile_core import songs as songs_lib
 from cantabile_core.env import CantabileEnv, TaskConfig, make_env
 
@@ -152,11 +152,15 @@ def test_concurrent_training_and_resume_after_kill(tmp_path):
     proc.wait()
     killed_at = json.loads((out / "train_state" / "state.json").read_text())["steps"]
     assert checkpoints.load_checkpoint(out).config["steps"] == killed_at  # still loadable
+    kept = [row for row in checkpoints.read_metrics(out) if row["step"] <= killed_at]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout + r.stderr
+    assert f"resuming {out} at step {killed_at:,} of 500" in r.stdout  # continued, not restarted
     final = checkpoints.load_checkpoint(out).config
     assert final["steps"] == 500
-    steps = [row["step"] for row in checkpoints.read_metrics(out) if "episode_return" in row]
+    rows = checkpoints.read_metrics(out)
+    assert rows[: len(kept)] == kept  # what was logged before the kill is kept as it was
+    steps = [row["step"] for row in rows if "episode_return" in row]
     assert steps == sorted(steps) and steps[-1] <= 500
 
 
@@ -187,12 +191,35 @@ def test_sigterm_stops_cleanly_and_the_run_resumes_where_it_stopped(tmp_path):
     assert not any(row.get("final") for row in checkpoints.read_metrics(out))  # no final evaluation yet
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout + r.stderr
+    assert f"resuming {out} at step {stopped_at:,} of 400" in r.stdout
     assert checkpoints.load_checkpoint(out).config["steps"] == 400
 
 
 def test_bad_save_interval_is_refused(tmp_path):
     with pytest.raises(train.TrainError, match="save-every-minutes"):
         tiny_config(tmp_path, save_every_s=-60)
+    for option, key in (("--eval-every", "eval_every"), ("--checkpoint-every", "checkpoint_every")):
+        with pytest.raises(train.TrainError, match=f"{option} must be a positive number of steps, got 0"):
+            tiny_config(tmp_path, **{key: 0})
+
+
+@pytest.mark.parametrize("changed, setting", [
+    (dict(hide_fingering=True), "hide_fingering"),
+    (dict(fingering="ot"), "fingering"),
+    (dict(seed=1), "seed"),
+    (dict(method="e2e"), "method"),
+])
+def test_resuming_with_other_settings_is_refused(base_run, tmp_path, changed, setting):
+    """The same --out with settings that define another run must not quietly go on
+    training the saved one under them."""
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(base_run, out)
+    before = (out / checkpoints.METRICS).read_bytes()
+    with pytest.raises(train.TrainError, match=f"holds a run with {setting}="):
+        train.Trainer(tiny_config(out, **{"method": "robopianist", "steps": 300, **changed}))
+    assert (out / checkpoints.METRICS).read_bytes() == before
 
 
 def test_workers_exit_when_the_learner_is_killed(tmp_path):
@@ -267,3 +294,23 @@ def test_waiting_for_workers_gives_up_on_silence_and_stops_on_request():
             train.Trainer._next_chunk(waiting, out_queue, [worker], poll_s=0.02, patience_polls=10**6)
     finally:
         worker.terminate()
+
+
+def test_rollout_of_a_checkpoint_is_the_rollout_eval_scores(tmp_path):
+    """`cantabile rollout --checkpoint` plays the policy in the task it trained in: a run
+    with its labels hidden sees the discovered (OT) assignment, not the song's labels."""
+    from cantabile_core import evaluation
+
+    out = tmp_path / "ot"
+    train.train(tiny_config(out, hide_fingering=True))
+    r = subprocess.run([sys.executable, "-m", "cantabile_core.cli", "rollout", "--song", "twinkle", "--checkpoint", str(out),
+                        "--out", str(tmp_path / "rollout")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    written = json.loads((tmp_path / "rollout" / "metrics.json").read_text())
+    song = songs_lib.load("twinkle")
+    scored = evaluation.evaluate_one(song, out)
+    assert written["episode_return"] == scored["episode_return"] and written["note_f1"] == scored["note_f1"]
+    ckpt = checkpoints.load_checkpoint(out)
+    labels = CantabileEnv(song, TaskConfig(fingering="labels"), seed=0)
+    with_labels = rollout.rollout(labels, checkpoints.load_policy(ckpt, labels), seed=0)
+    assert with_labels.episode_return != scored["episode_return"]  # the other task would have been told apart

@@ -60,7 +60,8 @@ async function refreshState() {
     s.policies.filter((p) => p.source !== "none" && !p.method.startsWith("residual")).map((p) => ({ value: p.id, label: p.label }))));
   fillSelect($("speed"), s.speeds.map((v) => ({ value: String(v), label: `${v}×` })), String(s.speed));
   $("no-policy").hidden = s.has_policy;
-  $("progress").textContent = `step ${s.step} / ${s.steps}${s.finished ? " (finished)" : s.playing ? "" : " (paused)"}`;
+  $("progress").textContent = s.error ? `step ${s.step} / ${s.steps}: ${s.error}`
+    : `step ${s.step} / ${s.steps}${s.finished ? " (finished)" : s.playing ? "" : " (paused)"}`;
   // A poll sent before the last intensity change was acknowledged carries the old c.
   if (!view.intensityDragging && asked > (view.intensitySentAt || 0)) {
     $("intensity").value = s.intensity;
