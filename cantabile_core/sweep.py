@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
 from cantabile_core import checkpoints
+from cantabile_core.performance import atomic_write_bytes
 from cantabile_core.train import BASE_FRACTION, PROTOCOLS
 
 METHODS = ("robopianist", "e2e", "residual_rp", "residual_e2e")
@@ -128,7 +129,7 @@ class Status:
 
 def _write_plan(root: Path, runs: List[Run]) -> None:
     root.mkdir(parents=True, exist_ok=True)
-    (root / "plan.json").write_text(json.dumps([asdict(r) for r in runs], indent=2))
+    atomic_write_bytes(root / "plan.json", json.dumps([asdict(r) for r in runs], indent=2).encode())
 
 
 def _report_progress(runs: List[Run], root: Path, state: Dict[str, str], start: float, start_steps: int) -> None:

@@ -20,6 +20,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import platform
 import queue as queue_lib
 import shutil
 import signal
@@ -444,6 +445,8 @@ class Trainer:
             "sac": cfg.sac.to_dict(),
             "residual": None,
             "device": str(self.device),
+            "host": {"cpus": os.cpu_count(), "machine": platform.machine(),
+                     "gpu": torch.cuda.get_device_name(self.device) if self.device.type == "cuda" else None},
             "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
         }
         if cfg.method == "residual":
@@ -577,7 +580,7 @@ class Trainer:
         if self.base_at is not None and previous_steps < self.base_at <= self.steps:
             checkpoints.save_checkpoint(self.out / "base", self.checkpoint_config(self.steps), self.policy_tensors())
             if (self.out / checkpoints.METRICS).exists():
-                shutil.copyfile(self.out / checkpoints.METRICS, self.out / "base" / checkpoints.METRICS)
+                atomic_write_bytes(self.out / "base" / checkpoints.METRICS, (self.out / checkpoints.METRICS).read_bytes())
         if previous_steps // cfg.eval_every < self.steps // cfg.eval_every and self._learning_started():
             row = {"step": self.steps, "wall_time": round(self.wall_time(), 2), **self.evaluate()}
             _append_log(self.out, row)

@@ -42,6 +42,7 @@ def collect():
             row["budget_steps"] = config.get("budget_steps")
             row["protocol"] = config.get("protocol")
             row["device"] = config.get("device")
+            row["trained_on"] = trained_on(config)
             # a residual's compute includes its frozen base's training
             row["base_steps"] = config["residual"]["base"].get("steps") if config.get("residual") else None
         sweeps = [evaluation.intensity_sweep(song, d) for d, config in zip(dirs, configs) if config.get("intensity_randomization")]
@@ -49,6 +50,17 @@ def collect():
             sweep["checkpoint"] = str(Path(sweep["checkpoint"]).relative_to(ROOT))
         data["songs"][song_name] = {"rows": rows, "sweeps": sweeps, "fingering": fingering_comparison(dirs, rows)}
     return data
+
+
+def trained_on(config: dict) -> str:
+    """The machine a checkpoint trained on, as far as its config records it (runs saved
+    before the trainer recorded its host say only the device)."""
+    host = config.get("host")
+    if not host:
+        return f"{config.get('device', '?')} (cores not recorded)"
+    if host.get("gpu"):
+        return f"{host['gpu']}, {host['cpus']} cores"
+    return f"{config.get('device', '?')}, {host['cpus']} cores"
 
 
 def fingering_curve(directory: Path):
@@ -120,17 +132,19 @@ def render(data) -> str:
         "`cantabile eval --song SONG --checkpoints ... --tau 4 8 12 15`. `tests/test_results.py`",
         "re-runs it and checks the numbers below are reproduced exactly.",
         "",
-        f"Machine: {data['machine']}, 2-core CPU VM, no GPU, Python {data['python']}.",
+        f"Evaluated on {data['machine']}, Python {data['python']}. Each row's \"trained on\" column is the machine its",
+        "checkpoint recorded. Checkpoints saved before the trainer recorded its host give only the device;",
+        "those runs trained on this repo's development machine, a 2-core CPU VM with no GPU.",
         f"Protocol `cpu` budget: baselines {budget['baseline']:,} steps, base {budget['base']:,} + residual {budget['residual']:,}.",
         "",
     ]
     for song, block in data["songs"].items():
         rows = block["rows"]
         lines += [f"## {song}", "",
-                  "| method | steps trained / budget | seed | Note F1 | Onset F1 | onsets matched / written | Vel MAE | Vel F1 (tau 8) | Mel-L2 | Loudness corr |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+                  "| method | steps trained / budget | seed | trained on | Note F1 | Onset F1 | onsets matched / written | Vel MAE | Vel F1 (tau 8) | Mel-L2 | Loudness corr |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
-            lines.append(f"| {r['method']} | {_steps(r)} | {r['seed']} | {_f(r['note_f1'])} | {_f(r['onset_f1'])} | "
+            lines.append(f"| {r['method']} | {_steps(r)} | {r['seed']} | {r['trained_on']} | {_f(r['note_f1'])} | {_f(r['onset_f1'])} | "
                          f"{r['matched_onsets']} / {r['score_onsets']} | {_f(r['velocity_mae'], 2)} | {_f(r['velocity_f1'])} | "
                          f"{_f(r['mel_l2'], 1)} | {_f(r['loudness_corr'])} |")
         verdict = velocity_verdict(rows)

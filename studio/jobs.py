@@ -185,9 +185,6 @@ class JobManager:
         self._schedule()
         return self.get(job_id)
 
-    def run_dir(self, job_id: str) -> Path:
-        return self.dir / job_id / "run"
-
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5)

@@ -71,4 +71,8 @@ def test_fingering_curve_reproduces_from_the_shipped_metrics_log():
     for song_name, block in embedded()["songs"].items():
         if block.get("fingering"):
             ot_dir = ROOT / "checkpoints" / song_name / "e2e_ot"
-            assert results.fingering_curve(ot_dir) == block["fingering"]["curve"]
+            curve = results.fingering_curve(ot_dir)
+            assert curve == block["fingering"]["curve"]
+            # issue 5: the discovered-fingering reward rises over training (its own logged term)
+            first, last = curve[0]["mean_per_step"], curve[-1]["mean_per_step"]
+            assert last > first + 0.1, f"OT fingering reward per step {first:.3f} -> {last:.3f}"
