@@ -72,10 +72,15 @@ class Studio:
             policy = self.library.default_policy(name) if song_name else self.session.policy_entry
         else:
             policy = self.library.policy(name, policy_id)
-        if policy.path is not None:
-            from cantabile_core.env import CantabileEnv, TaskConfig
+        if policy.path is not None:  # the task the policy trained in must exist on this song
+            from cantabile_core.env import CantabileEnv
 
-            checkpoints.check_compatible(checkpoints.load_checkpoint(policy.path).config, CantabileEnv(song, TaskConfig()))
+            config = checkpoints.load_checkpoint(policy.path).config
+            try:
+                env = CantabileEnv(song, checkpoints.task_config(config))
+            except ValueError as error:
+                raise checkpoints.CheckpointError(f"{policy.label} cannot play {song.name}: {error}") from None
+            checkpoints.check_compatible(config, env)
         self._start(song, policy, self.session.intensity)
 
     def render(self, reuse: bool = True) -> dict:
