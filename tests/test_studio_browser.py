@@ -385,13 +385,11 @@ def test_intensity_slider_changes_commanded_targets(page, studio):
 
 def _evaluated_onsets(c: float):
     """The onsets `cantabile eval` scores for the studio's default policy at intensity c."""
-    from cantabile_core import checkpoints, evaluation, rollout, songs
+    from cantabile_core import evaluation, songs
     from studio.library import Library
 
     policy = Library(Path(tempfile.mkdtemp()), None).default_policy(SONG)
-    with evaluation._one_thread():
-        env = evaluation._env_for(songs.load(SONG), checkpoints.load_checkpoint(policy.path).config, c)
-        result = rollout.rollout(env, checkpoints.load_policy(policy.path, env), seed=0)
+    result, _ = evaluation.checkpoint_rollout(songs.load(SONG), evaluation.load(policy.path), c)
     return [(step, key, velocity) for step, key, velocity, _ in result.performance.onsets]
 
 
