@@ -596,7 +596,8 @@ class SACLearner:
             self.log_alpha.copy_(tensors["log_alpha"][0])
         for opt_name, opt in self.optimizers.items():
             state = opt.state_dict()
-            state["state"] = _moments_by_index(tensors, opt_name) if legacy else self._moments_by_name(tensors, opt_name, opt)
+            moments = _moments_by_index(tensors, opt_name) if legacy else self._moments_by_name(tensors, opt_name, opt)
+            state["state"] = _shaped_like(moments, [p for group in opt.param_groups for p in group["params"]])
             opt.load_state_dict(state)
         self.updates = int(tensors["updates"][0])
 
@@ -620,6 +621,17 @@ class SACLearner:
             prefix, name = owners[id(param)]
             per_param[idx] = {"step": step.clone(), **{k: vals[name] for k, vals in parted[prefix].items()}}
         return per_param
+
+
+def _shaped_like(per_param: Dict[int, Dict[str, torch.Tensor]], params) -> Dict[int, Dict[str, torch.Tensor]]:
+    """Adam moments in their parameter's shape, and its step a scalar. Legacy states kept
+    the temperature's moments and step as 1-element vectors (log alpha was one then);
+    Adam's update cannot broadcast those onto the scalar log alpha."""
+    shaped = {}
+    for idx, moments in per_param.items():
+        shape = params[idx].shape
+        shaped[idx] = {k: (v.reshape(()) if k == "step" else v.reshape(shape)) for k, v in moments.items()}
+    return shaped
 
 
 def _moments_by_index(tensors, opt_name: str) -> Dict[int, Dict[str, torch.Tensor]]:

@@ -149,7 +149,9 @@ def _legacy_state(learner):
     out["log_alpha"] = learner.log_alpha.detach().reshape(1)
     for name, opt in learner.optimizers.items():
         for idx, st in opt.state_dict()["state"].items():
-            out.update({f"optim.{name}.{idx}.{k}": v.clone() for k, v in st.items()})
+            # the temperature's moments and step were 1-element vectors then, as in the
+            # legacy states of real runs (e.g. a clair_de_lune run saved at 125k steps)
+            out.update({f"optim.{name}.{idx}.{k}": (v.reshape(1) if name == "alpha" else v).clone() for k, v in st.items()})
     out["updates"] = torch.tensor([learner.updates])
     return out
 
@@ -188,6 +190,12 @@ def test_legacy_learner_state_still_loads_in_its_own_layout():
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
+    batch = _random_batch(40, 5, sparse, seed=9)  # and it trains on: every moment has its parameter's shape
+    losses = []
+    for learner in (source, target):
+        torch.manual_seed(3)
+        losses.append(learner.update(batch))
+    assert losses[0] == losses[1]
 
 
 def test_sparse_learner_acts_on_plain_observations():
