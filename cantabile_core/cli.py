@@ -146,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_score_metrics)
 
     p = sub.add_parser("rollout", help="play one deterministic episode and write MIDI, WAV and metrics")
-    p.add_argument("--song", required=True, help="song name (see `cantabile songs`) or a .mid path")
+    p.add_argument("--song", required=True, help="song name (see `cantabile songs`), or a .mid, .musicxml or .mxl path")
     p.add_argument("--policy", choices=("zero", "random"), default="zero", help="untrained policy, without --checkpoint")
     p.add_argument("--checkpoint", type=Path, default=None,
                    help="a trained checkpoint directory: its deterministic policy, in the task it trained in")
