@@ -116,10 +116,11 @@ def cmd_rollout(args) -> int:
             print(f"note: {song.name} carries no fingering labels; the label-based fingering reward is disabled for it "
                   "and fingering is discovered by optimal transport instead", file=sys.stderr)
         try:
-            env = env_lib.CantabileEnv(song, env_lib.TaskConfig(intensity=args.intensity), seed=args.seed)
+            env = env_lib.CantabileEnv(song, env_lib.TaskConfig(intensity=args.intensity, fingering=args.fingering),
+                                       seed=args.seed)
         except ValueError as error:
             raise UsageError(str(error)) from None
-        policy = rollout.zero_policy(env) if args.policy == "zero" else rollout.random_policy(env, args.seed)
+        policy = rollout.untrained_policy(args.policy, env, args.seed)
         result = rollout.rollout(env, policy, seed=args.seed)
     scores = rollout.write_rollout(result, args.out, args.tau)
     print(f"wrote {args.out}/performance.mid, reference.mid, performance.wav, reference.wav, metrics.json")
@@ -147,10 +148,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("rollout", help="play one deterministic episode and write MIDI, WAV and metrics")
     p.add_argument("--song", required=True, help="song name (see `cantabile songs`), or a .mid, .musicxml or .mxl path")
-    p.add_argument("--policy", choices=("zero", "random"), default="zero", help="untrained policy, without --checkpoint")
+    p.add_argument("--policy", choices=("zero", "random", "kinematic"), default="zero",
+                   help="a policy that needs no training, without --checkpoint: zero, random, or kinematic "
+                        "(the score-driven IK pianist)")
     p.add_argument("--checkpoint", type=Path, default=None,
                    help="a trained checkpoint directory: its deterministic policy, in the task it trained in")
     p.add_argument("--intensity", type=_positive, default=C.INTENSITY_DEFAULT)
+    p.add_argument("--fingering", choices=("auto", "labels", "ot"), default="auto",
+                   help="without --checkpoint: the song's labels, or fingering discovered by assignment (ot; "
+                        "labels hidden); auto uses labels where the song has them")
     p.add_argument("--seed", type=int, default=0, help="initial state (and the random policy); 0 is what `cantabile eval` plays")
     p.add_argument("--tau", type=_positive, default=C.VELOCITY_F1_TOLERANCE)
     p.add_argument("--out", type=Path, required=True)

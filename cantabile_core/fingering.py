@@ -11,7 +11,7 @@ shaping term applied to the assigned pairs:
     r_ot = mean_{(f, k) assigned} tolerance(||p_f - p_k||, bounds=(0, 0.01), margin=0.1)
 """
 
-from typing import List, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 from dm_control.utils.rewards import tolerance
@@ -23,13 +23,17 @@ from scipy.optimize import linear_sum_assignment
 # of the Shadow Hand's workspace; `assign(..., reach=...)` takes another value.
 REACH = 0.2  # m
 OUT_OF_REACH = 10.0  # m-equivalent cost: any in-reach assignment is cheaper
+BUSY = 100.0  # m-equivalent cost of a fingertip that is holding another key: above any reach penalty
 FINGER_CLOSE = 0.01  # m, RoboPianist's _FINGER_CLOSE_ENOUGH_TO_KEY
 FINGER_MARGIN = 0.1  # m, RoboPianist's margin (10 x the bound)
 
 
-def assign(fingertips: np.ndarray, keys: np.ndarray, reach: float = REACH) -> List[Tuple[int, int]]:
+def assign(fingertips: np.ndarray, keys: np.ndarray, reach: float = REACH,
+           unavailable: Optional[np.ndarray] = None) -> List[Tuple[int, int]]:
     """Assigns each key (rows of `keys`, (n, 3)) to one of the 10 fingertips ((10, 3);
     0-4 right thumb..little, 5-9 left). Returns [(key_index, finger)], one per key.
+    `unavailable` (10,) bool marks fingertips already busy (holding a key): they are
+    used only when no free one is left.
 
     At most 10 keys; raises ValueError for more (a hand has five fingers).
     """
@@ -45,6 +49,8 @@ def assign(fingertips: np.ndarray, keys: np.ndarray, reach: float = REACH) -> Li
     if hand_centres is not None:
         reach_of_hand = np.linalg.norm(keys[:, None, :] - hand_centres[None, :, :], axis=-1) > reach  # (n, 2)
         cost += OUT_OF_REACH * np.repeat(reach_of_hand, 5, axis=1)
+    if unavailable is not None:
+        cost += BUSY * np.asarray(unavailable, dtype=np.float64)[None, :]
     rows, cols = linear_sum_assignment(cost)
     return sorted(zip(rows.tolist(), cols.tolist()))
 

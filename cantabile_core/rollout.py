@@ -7,12 +7,12 @@ writes the files the CLI promises (performance/reference MIDI and WAV, metrics.j
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from cantabile_core import audio, metrics, performance as perf_io
-from cantabile_core.env import CantabileEnv
+from cantabile_core import audio, checkpoints, kinematic, metrics, performance as perf_io
+from cantabile_core.env import CantabileEnv, TaskConfig
 
 Policy = Callable[[np.ndarray], np.ndarray]
 
@@ -25,6 +25,35 @@ def zero_policy(env: CantabileEnv) -> Policy:
 def random_policy(env: CantabileEnv, seed: int = 0) -> Policy:
     rng = np.random.default_rng(seed)
     return lambda observation: rng.uniform(env.action_low, env.action_high).astype(np.float32)
+
+
+def kinematic_policy(env: CantabileEnv, seed: int = 0) -> Policy:
+    """The score-driven pianist (`kinematic.py`): IK toward fingertip targets planned from the score."""
+    return kinematic.KinematicPianist(env)
+
+
+UNTRAINED_POLICIES = {"zero": lambda env, seed: zero_policy(env), "random": random_policy, "kinematic": kinematic_policy}
+
+
+def untrained_policy(name: str, env: CantabileEnv, seed: int = 0) -> Policy:
+    """A policy that needs no checkpoint, by name (the CLI's --policy)."""
+    if name not in UNTRAINED_POLICIES:
+        raise ValueError(f"unknown policy {name!r}; valid: {', '.join(UNTRAINED_POLICIES)}")
+    return UNTRAINED_POLICIES[name](env, seed)
+
+
+def build_policy(source, song, intensity: float = 1.0, seed: int = 0,
+                 fingering: str = "auto") -> Tuple[CantabileEnv, Policy]:
+    """The one place a policy is built, with the environment it plays in: `source` names
+    an untrained policy (zero, random, kinematic) or is a checkpoint (directory or loaded),
+    which plays in the task it trained in (fingering mode included)."""
+    if isinstance(source, str) and source in UNTRAINED_POLICIES:
+        env = CantabileEnv(song, TaskConfig(intensity=intensity, fingering=fingering), seed=seed)
+        env.reset(seed=seed)  # dm_control builds the final Physics on the first reset
+        return env, untrained_policy(source, env, seed)
+    ckpt = source if isinstance(source, checkpoints.Checkpoint) else checkpoints.load_checkpoint(Path(source))
+    env = CantabileEnv(song, checkpoints.task_config(ckpt.config, intensity), seed=seed)
+    return env, checkpoints.load_policy(ckpt, env)
 
 
 @dataclass

@@ -40,6 +40,8 @@ class PolicyEntry:
 
 
 NO_POLICY = PolicyEntry("none", "no policy (hands at rest)", "none", 0, "none", None)
+# The score-driven pianist: needs no checkpoint, so it plays every song, uploads included.
+KINEMATIC = PolicyEntry("kinematic", "kinematic pianist (score-driven IK, no training)", "kinematic", 0, "built in", None)
 
 
 class Library:
@@ -106,7 +108,7 @@ class Library:
     # Policies.
 
     def policies(self, song_name: str) -> List[PolicyEntry]:
-        entries = [NO_POLICY]
+        entries = [NO_POLICY, KINEMATIC]
         song_dir = self.shipped_dir / song_name
         if song_dir.is_dir():
             for d in sorted(song_dir.iterdir()):
@@ -164,13 +166,15 @@ class Library:
         raise LibraryError(f"unknown policy {policy_id!r} for {song_name}; valid: {valid}")
 
     def default_policy(self, song_name: str) -> PolicyEntry:
+        """A checkpoint given on the command line; else the shipped residual on the
+        kinematic base where one ships; else the kinematic pianist, which plays every song
+        better than the policies trained from scratch that ship (RESULTS.md)."""
         entries = self.policies(song_name)
-        for preferred in ("cli", "shipped:e2e_ir", "shipped:residual_e2e", "shipped:e2e"):
+        for preferred in ("cli", "shipped:residual_kinematic"):
             for e in entries:
                 if e.id == preferred:
                     return e
-        trained = [e for e in entries if e.source != "none"]
-        return trained[0] if trained else NO_POLICY
+        return KINEMATIC
 
     def as_dicts(self, song_name: str) -> List[Dict]:
         return [e.to_dict() | {"path": None} for e in self.policies(song_name)]

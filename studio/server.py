@@ -321,8 +321,6 @@ def main(argv=None) -> int:
             return 2
     studio = Studio(args.song, args.data_dir, args.checkpoint, args.viser_port, args.host, args.max_jobs,
                     "cli" if args.checkpoint else None)
-    if studio.session.policy_entry.id == "none":
-        print(f"note: no trained policy for {args.song} yet: the hands rest; start a training job from the page")
     # Bind before announcing the URL, so whoever waits for it can connect at once.
     sock = socket.socket(socket.AF_INET6 if ":" in args.host else socket.AF_INET)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)

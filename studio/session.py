@@ -15,12 +15,11 @@ from typing import Callable, Dict, List, Optional
 
 import numpy as np
 
-from cantabile_core import audio, checkpoints, metrics, performance as perf_io, rollout
+from cantabile_core import metrics, performance as perf_io, rollout
 from cantabile_core import constants as C
-from cantabile_core.env import CantabileEnv, TaskConfig
 from cantabile_core.rewards import command_velocity
 
-from studio.library import NO_POLICY, PolicyEntry
+from studio.library import KINEMATIC, NO_POLICY, PolicyEntry
 from studio.scene import PianoScene, classify
 
 SPEEDS = (0.25, 0.5, 1.0, 1.5, 2.0, 4.0)
@@ -50,10 +49,8 @@ class LiveSession:
     def __init__(self, song, policy: PolicyEntry, viser_server, intensity: float = 1.0, speed: float = 1.0):
         self.song = song
         self.policy_entry = policy
-        ckpt = checkpoints.load_checkpoint(policy.path) if policy.path is not None else None
-        config = checkpoints.task_config(ckpt.config, intensity) if ckpt else TaskConfig(intensity=intensity)
-        self.env = CantabileEnv(song, config, seed=0)
-        self.policy: Callable = checkpoints.load_policy(ckpt, self.env) if ckpt else rollout.zero_policy(self.env)
+        source = policy.path if policy.path is not None else ("kinematic" if policy.id == KINEMATIC.id else "zero")
+        self.env, self.policy = rollout.build_policy(source, song, intensity, seed=0)
         self.lock = threading.RLock()
         self.env.reset(seed=0)  # dm_control builds the final Physics on the first reset
         self.scene = PianoScene(viser_server, self.env.physics, self.env.task.piano) if viser_server is not None else None

@@ -45,8 +45,23 @@ def midi_bytes(notes=((60, 0.0, 0.5),)) -> bytes:
 def test_state_and_roll(client):
     state = client.get("/api/state").json()
     assert state["song"] == "twinkle" and state["steps"] == 158
+    # No checkpoint ships for twinkle: the score-driven pianist plays it, with no training.
+    assert state["policy"] == "kinematic" and state["has_policy"]
     roll = client.get("/api/roll").json()
     assert len(roll["notes"]) == 34 and all(n["target"] == n["written"] for n in roll["notes"])
+
+
+def test_an_upload_plays_with_the_kinematic_pianist(tmp_path):
+    own = Studio("twinkle", tmp_path)  # its own uploads folder, so the upload counts elsewhere hold
+    client = TestClient(create_app(own))
+    r = client.post("/api/upload", files={"file": ("scale.mid", midi_bytes([(60 + i, 0.4 * i, 0.4 * i + 0.3) for i in range(5)]), "audio/midi")})
+    assert r.status_code == 200, r.text
+    try:
+        assert client.post("/api/select", json={"song": r.json()["song"]}).status_code == 200
+        state = client.get("/api/state").json()
+        assert state["policy"] == "kinematic" and "kinematic" in [p["id"] for p in state["policies"]]
+    finally:
+        own.close()
 
 
 def test_unknown_song_and_policy_leave_the_performance_untouched(client):
@@ -62,6 +77,7 @@ def test_unknown_song_and_policy_leave_the_performance_untouched(client):
 def test_intensity_is_applied_at_the_next_control_step(client, studio):
     r = client.post("/api/intensity", json={"c": 3.0})
     assert r.status_code == 422 and "intensity must be within" in r.json()["error"]
+    client.post("/api/control", json={"action": "restart"})  # the 8 s song may have ended during earlier tests
     client.post("/api/control", json={"action": "play"})
     r = client.post("/api/intensity", json={"c": 1.5})
     assert r.status_code == 200
@@ -112,7 +128,7 @@ def test_no_request_path_reaches_the_filesystem(client):
 def test_exports_are_named_and_valid(client):
     r = client.get("/api/export/midi")
     assert r.status_code == 200 and r.content[:4] == b"MThd"
-    assert 'filename="twinkle_none_c' in r.headers["content-disposition"]
+    assert 'filename="twinkle_kinematic_c' in r.headers["content-disposition"]
     r = client.get("/api/export/wav")
     assert r.status_code == 200 and r.content[:4] == b"RIFF"
 

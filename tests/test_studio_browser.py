@@ -404,19 +404,21 @@ def test_intensity_slider_changes_commanded_targets(page, studio):
 
 
 def _evaluated_onsets(c: float):
-    """The onsets `cantabile eval` scores for the studio's default policy at intensity c."""
-    from cantabile_core import evaluation, songs
+    """The onsets of the studio's default policy's rollout at intensity c, built where
+    `cantabile rollout` builds it."""
+    from cantabile_core import rollout, songs
     from studio.library import Library
 
     policy = Library(Path(tempfile.mkdtemp()), None).default_policy(SONG)
-    result, _ = evaluation.checkpoint_rollout(songs.load(SONG), evaluation.load(policy.path), c)
+    env, play = rollout.build_policy(policy.path or policy.id, songs.load(SONG), c)
+    result = rollout.rollout(env, play)
     return [(step, key, velocity) for step, key, velocity, _ in result.performance.onsets]
 
 
 def test_velocity_response_to_intensity(page, studio, artifacts_dir):
     """Plays the song at c=0.5 and at c=1.5 (4x speed, restart in between). The studio's
-    performance is the one `cantabile eval` scores at that c, onset for onset, and the
-    shipped intensity-randomised policy plays its matched notes louder at 1.5."""
+    performance is the default policy's rollout at that c, onset for onset, and it plays
+    its matched notes louder at 1.5."""
     set_speed(page, studio, 4.0)
     windows = {}
     try:
@@ -461,7 +463,7 @@ def test_velocity_response_to_intensity(page, studio, artifacts_dir):
     (artifacts_dir / "studio_velocity_response.json").write_text(json.dumps(windows, indent=2) + "\n")
     print("velocity response:", json.dumps(windows))
     low, high = windows[0.5], windows[1.5]
-    assert low["matched"] and high["matched"], f"the shipped policy matched no onset in a window: {windows}"
+    assert low["matched"] and high["matched"], f"the default policy matched no onset in a window: {windows}"
     assert high["mean_velocity_matched"] > low["mean_velocity_matched"], windows
 
 

@@ -57,7 +57,7 @@ async function refreshState() {
   fillSelect($("song"), s.songs.map((n) => ({ value: n, label: n })), s.song);
   fillSelect($("policy"), s.policies.map((p) => ({ value: p.id, label: p.label })), s.policy);
   fillSelect($("job-base"), [{ value: "", label: "(none)" }].concat(
-    s.policies.filter((p) => p.source !== "none" && !p.method.startsWith("residual")).map((p) => ({ value: p.id, label: p.label }))));
+    s.policies.filter((p) => p.source !== "none" && p.source !== "built in" && !p.method.startsWith("residual")).map((p) => ({ value: p.id, label: p.label }))));
   fillSelect($("speed"), s.speeds.map((v) => ({ value: String(v), label: `${v}×` })), String(s.speed));
   $("no-policy").hidden = s.has_policy;
   $("progress").textContent = s.error ? `step ${s.step} / ${s.steps}: ${s.error}`

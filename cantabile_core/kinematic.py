@@ -1,0 +1,570 @@
+"""The score-driven pianist: fingertip targets planned from the score, reached by IK.
+
+A base policy that needs no training. At every 50 ms control step it
+
+1. **plans** where each of the ten fingertips should be, from the score and its
+   fingering (`plan_strokes`):
+   * a finger whose next note is due is driven through its key, with a strike (how
+     early it starts, how hard its first step overshoots) chosen for the commanded
+     velocity g_cmd = clip(round(c g), 1, 127) (`StrikeCalibration`);
+   * a finger holding a key keeps it at `HOLD_DEPTH` until the written release;
+   * a finger whose next note is near hovers `HOVER_HEIGHT` above that key;
+   * every other fingertip rests above the keys under its place on the hand;
+   * each hand's slide along the keyboard (`forearm_tx`) follows the mean of its
+     upcoming keys less each finger's offset on the hand (HandelBot's scripted wrist
+     path), smoothed over the look-ahead and led by the slide's servo lag;
+   * the sustain pedal follows the score;
+2. **solves** damped least squares IK from the current simulated state toward those
+   targets, over each hand's own 19 actuated coordinates (`HandIK`):
+
+       min_dq  sum_f || W_f (J_f dq - e_f) ||^2 + w_post^2 || q + dq - q_post ||^2 + lambda^2 || dq ||^2
+
+   with J_f the fingertip site Jacobian (`mj_jacSite`) restricted to the hand's
+   coordinates, and a coupled distal tendon (J1 + J2) as one coordinate;
+3. **acts**: position servos take the solved joint targets directly, the tendon
+   actuators take J1 + J2, and everything is clipped to the action box.
+
+The solver is closed loop: every step starts from the physics state the simulator
+reached, so a finger held back by a key or pushed off course is corrected next step.
+"""
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+import hashlib
+import json
+
+import mujoco
+import numpy as np
+
+from cantabile_core import constants as C
+from cantabile_core import fingering as fingering_lib
+from cantabile_core import rewards
+
+# --- Constants of the controller, each with its reason ---------------------------------
+
+HOVER_HEIGHT = 0.015  # m above a key's top; over a white key's front no black key is in the way
+STRIKE_DEPTH = 0.025  # m below the top: where a striking fingertip is aimed
+HOLD_DEPTH = 0.02  # m below the top: a held key's target (the finger servos are too weak to hold it from the top)
+RELEASE_LEAD = 1  # steps before the written release that the finger starts to lift
+NEAR_STEPS = 12  # a finger whose next note is within 0.6 s waits over that key
+HOLD_REACH = 0.03  # m: a held key this far from where the hand's place puts its finger is let go (the finger would drag over the keys)
+FOREARM_LEAD = 3  # steps: the boosted slide servo's time constant is 67.5 / (300 x 3) = 75 ms; 3 of them settle it
+WHITE_PRESS_X = 0.035  # m, world x on a white key: in front of the black keys (their front is at +0.015)
+THUMB_PRESS_X = 0.06  # m: the thumb sits 9 cm nearer the player than the fingers and reaches the keys' front
+# m: the thumb's tip gets 1 cm below a key top only 4-10 cm from its rest place toward the
+# index finger (sampled joint configurations, forearm_ty 0.04), so it strikes tucked under.
+THUMB_TUCK = 0.055
+BLACK_PRESS_X = 0.015  # m from its centre (-0.03, half-length 0.045): the black key's front half
+IK_ITERATIONS = 3
+IK_DAMPING = 1e-3
+POSTURE_WEIGHT = 0.03
+# IK weights on (x along the key, y across the keys, z height) per fingertip role: y picks
+# the key; a resting fingertip only has to stay clear of the keys.
+ROLE_WEIGHTS = {
+    "press": np.array([0.5, 1.0, 1.0]),
+    "hover": np.array([0.3, 1.0, 1.0]),
+    "rest": np.array([0.1, 0.3, 1.0]),
+}
+REST_X = 0.02  # m: a resting fingertip over the white keys, short of the black keys' front (+0.015)
+FOREARM_TY = 0.04  # m toward the fallboard: the middle of its [0, 0.06] travel, where thumb and little finger both reach the keys
+TRACKING_BOOST = 2.0  # command q + b (q - q_actual): the servos' effective stiffness times (1 + b), their lag / (1 + b)
+FIXED_WEIGHT = 10.0  # posture weight that keeps a coordinate where the simulator has it (the slides)
+
+
+# --- Strokes: the score, finger by finger -----------------------------------------------
+
+
+@dataclass(frozen=True)
+class Stroke:
+    """One written note as one finger plays it: key down from `onset` until `release`
+    (control steps, release exclusive), at written velocity `velocity`."""
+
+    finger: int  # 0-4 right thumb..little, 5-9 left
+    key: int
+    onset: int
+    release: int
+    velocity: int
+
+
+@dataclass(frozen=True)
+class Strike:
+    """How a stroke is to be struck: commanded velocity g_cmd, and the calibrated
+    (lead, drive) expected to sound at it."""
+
+    stroke: Stroke
+    target_velocity: int
+    lead: int
+    drive: float
+
+
+def _note_runs(active: np.ndarray) -> List[Tuple[int, int, int]]:
+    """(key, onset, release) for every run of consecutive active steps."""
+    runs = []
+    steps = len(active)
+    for key in range(active.shape[1]):
+        column = active[:, key].astype(np.int8)
+        edges = np.diff(np.concatenate([[0], column, [0]]))
+        for start, end in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+            runs.append((key, int(start), int(min(end, steps))))
+    return sorted(runs, key=lambda r: (r[1], r[0]))
+
+
+def strokes_from_labels(targets) -> List[Stroke]:
+    """The score's own fingering (RoboPianist's `part`: 0-9)."""
+    strokes = []
+    for key, onset, release in _note_runs(targets.active):
+        finger = int(targets.fingering[onset, key])
+        if finger < 0:
+            raise ValueError(f"key {key} at step {onset} has no fingering label")
+        strokes.append(Stroke(finger, key, onset, release, int(targets.onset_velocity[onset, key])))
+    return strokes
+
+
+def strokes_discovered(targets, key_positions: np.ndarray, rest_tips: np.ndarray) -> List[Stroke]:
+    """Fingering discovered by assignment (`fingering.assign`, RP1M-style) on planned
+    fingertips: at each onset step the new keys go to the free fingertips nearest them,
+    where each hand's fingertips sit at their rest offsets around the hand's last place."""
+    runs = _note_runs(targets.active)
+    by_onset: Dict[int, List[Tuple[int, int]]] = {}
+    for key, onset, release in runs:
+        by_onset.setdefault(onset, []).append((key, release))
+    offsets = rest_tips.copy()
+    hand_shift = np.zeros(2)  # lateral (y) shift of each hand from its rest place
+    busy_until = np.zeros(10, dtype=np.int64)
+    strokes = []
+    for onset in sorted(by_onset):
+        notes = by_onset[onset]
+        tips = offsets.copy()
+        tips[:5, 1] += hand_shift[0]
+        tips[5:, 1] += hand_shift[1]
+        unavailable = busy_until > onset
+        pairs = fingering_lib.assign(tips, key_positions[[k for k, _ in notes]], unavailable=unavailable)
+        for index, finger in pairs:
+            key, release = notes[index]
+            busy_until[finger] = release
+            strokes.append(Stroke(finger, key, onset, release, int(targets.onset_velocity[onset, key])))
+        for hand in (0, 1):
+            mine = [(notes[i][0], f) for i, f in pairs if (f >= 5) == bool(hand)]
+            if mine:
+                hand_shift[hand] = np.mean([key_positions[k, 1] - rest_tips[f, 1] for k, f in mine])
+    return sorted(strokes, key=lambda s: (s.onset, s.key))
+
+
+# --- Strike calibration: velocity -> depth ----------------------------------------------
+
+
+@dataclass
+class StrikeCalibration:
+    """Sensed MIDI velocity of a strike as a function of how it is driven, per finger:
+    measured by `scripts/calibrate_strike.py`, inverted by interpolation.
+
+    A strike is (lead, drive): it starts `lead` control steps before the written onset
+    (0 or 1), and on its first step the striking finger's joint targets overshoot the
+    IK solution by `drive` times the step it made, q_cmd = q + drive (q - q_previous).
+    Only strikes that landed in the written onset's step are kept: soft ones need the
+    extra step of lead, loud ones arrive within one."""
+
+    velocities: List[np.ndarray]  # per finger: (n,) measured velocities, increasing
+    leads: List[np.ndarray]  # per finger: (n,) lead of each
+    drives: List[np.ndarray]  # per finger: (n,) drive of each
+    borrowed: Dict[int, int] = field(default_factory=dict)  # finger -> the finger whose curve it uses
+
+    @classmethod
+    def default(cls) -> "StrikeCalibration":
+        if CALIBRATION_PATH.is_file():
+            return cls.load(CALIBRATION_PATH)
+        raise FileNotFoundError(f"no strike calibration at {CALIBRATION_PATH}; run scripts/calibrate_strike.py")
+
+    @classmethod
+    def from_measurements(cls, rows: Sequence[dict]) -> "StrikeCalibration":
+        """rows: {finger, lead, drive, velocity, offset}; keeps on-time strikes and, per
+        finger, the monotone envelope (each louder point needs a stronger strike)."""
+        velocities, leads, drives = [], [], []
+        borrowed = {}
+        for finger in range(10):
+            mine = sorted(((r["lead"], r["drive"], r["velocity"]) for r in rows
+                           if r["finger"] == finger and r["offset"] == 0 and r["velocity"] > 0),
+                          key=lambda x: (-x[0], x[1]))  # lead 1 (softest) first, then by drive
+            kept, loudest = [], 0
+            for lead, drive, velocity in mine:
+                if velocity > loudest:
+                    kept.append((velocity, lead, drive))
+                    loudest = velocity
+            if not kept:
+                velocities.append(None), leads.append(None), drives.append(None)
+                continue
+            v, l, d = (np.array(x, dtype=np.float64) for x in zip(*kept))
+            velocities.append(v), leads.append(l.astype(np.int64)), drives.append(d)
+        for finger in range(10):
+            if velocities[finger] is None:  # never sounded on time: use the nearest finger of its hand that did
+                hand = range(5 * (finger // 5), 5 * (finger // 5) + 5)
+                donors = sorted((abs(f - finger), f) for f in hand if velocities[f] is not None)
+                if not donors:
+                    raise ValueError(f"no finger of hand {finger // 5} landed a strike on time; calibration failed")
+                donor = donors[0][1]
+                velocities[finger], leads[finger], drives[finger] = velocities[donor], leads[donor], drives[donor]
+                borrowed[finger] = donor
+        calibration = cls(velocities, leads, drives)
+        calibration.borrowed = borrowed
+        return calibration
+
+    @classmethod
+    def load(cls, path: Path) -> "StrikeCalibration":
+        return cls.from_measurements(json.loads(Path(path).read_text())["measurements"])
+
+    def strike_for(self, finger: int, velocity: float) -> Tuple[int, float]:
+        """(lead, drive) of the strike expected to sound at `velocity`."""
+        v, leads, drives = self.velocities[finger], self.leads[finger], self.drives[finger]
+        i = int(np.searchsorted(v, velocity))
+        if i == 0:
+            return int(leads[0]), float(drives[0])
+        if i == len(v):
+            return int(leads[-1]), float(drives[-1])
+        lo, hi = i - 1, i
+        if leads[lo] == leads[hi]:
+            w = (velocity - v[lo]) / (v[hi] - v[lo])
+            return int(leads[lo]), float(drives[lo] + w * (drives[hi] - drives[lo]))
+        nearest = lo if velocity - v[lo] <= v[hi] - velocity else hi
+        return int(leads[nearest]), float(drives[nearest])
+
+
+CALIBRATION_PATH = Path(__file__).parent / "data" / "strike_calibration.json"
+
+
+def calibration_hash(path: Path = CALIBRATION_PATH) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16] if Path(path).is_file() else "uncalibrated"
+
+
+# --- IK over one hand --------------------------------------------------------------------
+
+
+class HandIK:
+    """Damped least squares over one hand's actuated coordinates (one per actuator of the
+    hand, a coupled tendon counting as one coordinate J1 + J2)."""
+
+    def __init__(self, physics, hand, action_slice: slice):
+        model = physics.model.ptr
+        self.hand = hand
+        self.action_slice = action_slice
+        self.site_ids = np.asarray(physics.bind(hand.fingertip_sites).element_id, dtype=np.int64)
+        columns: List[List[Tuple[int, float]]] = []  # per coordinate: (dof, weight)
+        qpos: List[List[int]] = []
+        low, high = [], []
+        for actuator in hand.actuators:
+            b = physics.bind(actuator)
+            low.append(float(b.ctrlrange[0]))
+            high.append(float(b.ctrlrange[1]))
+            if actuator.joint is not None:
+                j = physics.bind(actuator.joint)
+                columns.append([(int(j.dofadr), 1.0)])
+                qpos.append([int(j.qposadr)])
+            else:  # tendon J1 + J2: both joints move by half the coordinate's change
+                joints = [physics.bind(t.joint) for t in actuator.tendon.joint]
+                columns.append([(int(j.dofadr), 0.5) for j in joints])
+                qpos.append([int(j.qposadr) for j in joints])
+        self.columns, self.qpos_adr = columns, qpos
+        self.low, self.high = np.array(low), np.array(high)
+        self.n = len(columns)
+        names = [a.name for a in hand.actuators]
+        self.forearm_tx = names.index("forearm_tx")
+        self.forearm_ty = names.index("forearm_ty")
+        prefixes = ("TH", "FF", "MF", "RF", "LF")
+        self.finger_coordinates = [np.array([i for i, n in enumerate(names) if n.split("_A_")[-1].startswith(p)])
+                                   for p in prefixes]
+        self.is_finger_dof = np.array([not (n.startswith("forearm") or "_WRJ" in n) for n in names])
+        dofs = sorted({d for c in columns for d, _ in c})
+        self._dofs = np.array(dofs)
+        # Map from the reduced dof list to coordinates: (n_dofs_used, n) matrix.
+        self._select = np.zeros((model.nv, self.n))
+        for i, c in enumerate(columns):
+            for dof, w in c:
+                self._select[dof, i] = w
+        self._select = self._select[self._dofs]
+        self._jac = np.zeros((3, model.nv))
+
+    def coordinates(self, qpos: np.ndarray) -> np.ndarray:
+        return np.array([sum(qpos[a] for a in adr) for adr in self.qpos_adr])
+
+    def set(self, qpos: np.ndarray, coordinates: np.ndarray) -> None:
+        """Writes coordinates into qpos (a tendon's J1 + J2 split evenly)."""
+        for adr, value in zip(self.qpos_adr, coordinates):
+            for a in adr:
+                qpos[a] = value / len(adr)
+
+    def apply(self, qpos: np.ndarray, dq: np.ndarray) -> None:
+        for adr, step in zip(self.qpos_adr, dq):
+            for a in adr:
+                qpos[a] += step / len(adr)
+
+    def jacobians(self, model, data) -> np.ndarray:
+        """(5, 3, n) fingertip Jacobians in the hand's coordinates."""
+        out = np.empty((5, 3, self.n))
+        for i, sid in enumerate(self.site_ids):
+            mujoco.mj_jacSite(model, data, self._jac, None, int(sid))
+            out[i] = self._jac[:, self._dofs] @ self._select
+        return out
+
+    def step(self, model, data, targets: np.ndarray, weights: np.ndarray, posture: np.ndarray,
+             posture_weights: np.ndarray) -> np.ndarray:
+        """One damped least squares step on the data's current kinematics; returns dq."""
+        q = self.coordinates(data.qpos)
+        jac = self.jacobians(model, data).reshape(15, self.n)
+        error = (targets - data.site_xpos[self.site_ids]).reshape(15)
+        w = weights.reshape(15)
+        a = np.concatenate([w[:, None] * jac, np.diag(posture_weights)])
+        b = np.concatenate([w * error, posture_weights * (posture - q)])
+        h = a.T @ a + IK_DAMPING * np.eye(self.n)
+        dq = np.linalg.solve(h, a.T @ b)
+        # Stay inside the actuator box.
+        return np.clip(q + dq, self.low, self.high) - q
+
+
+# --- The pianist ------------------------------------------------------------------------
+
+
+class KinematicPianist:
+    """A policy(observation) -> action that plays the env's song from its score.
+
+    Reads the task's step index, intensity and physics state; the observation itself is
+    not needed (the score is the plan)."""
+
+    def __init__(self, env, calibration: Optional[StrikeCalibration] = None, fingering: str = "auto"):
+        self.env = env
+        self.task = env.task
+        self.calibration = calibration or StrikeCalibration.default()
+        physics = env.physics
+        self.model = physics.model.ptr
+        self._data = mujoco.MjData(self.model)
+        hands = (self.task.right_hand, self.task.left_hand)
+        n_right = len(hands[0].actuators)
+        slices = (slice(0, n_right), slice(n_right, n_right + len(hands[1].actuators)))
+        self.ik = [HandIK(physics, h, s) for h, s in zip(hands, slices)]
+        self._key_geometry(physics)
+        self._rest(physics)
+        targets = self.task.targets
+        mode = fingering
+        if mode == "auto":
+            mode = self.task.fingering_mode if self.task.fingering_mode in ("labels", "ot") else "ot"
+        if mode == "labels":
+            self.strokes = strokes_from_labels(targets)
+        else:
+            self.strokes = strokes_discovered(targets, self.key_points, self.press_offsets)
+        self.fingering_mode = mode
+        self._by_finger: List[List[Stroke]] = [[s for s in self.strokes if s.finger == f] for f in range(10)]
+        self._forearm_plan = self._plan_forearm(targets.steps)
+        self._nominal = [self._nominal_posture(ik) for ik in self.ik]
+        # Fraction of a commanded slide move done in one control step: a first-order servo
+        # with time constant damping / (kp (1 + boost)).
+        slide = physics.bind(self.task.right_hand.actuators[self.ik[0].forearm_tx])
+        damping = float(physics.bind(self.task.right_hand.actuators[self.ik[0].forearm_tx].joint).damping[0])
+        tau = damping / (float(slide.gainprm[0]) * (1.0 + TRACKING_BOOST))
+        self._slide_reach = 1.0 - np.exp(-C.CONTROL_TIMESTEP / tau)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forgets the warm start (call at the start of an episode)."""
+        self._solution = [q.copy() for q in self._nominal]
+
+    @staticmethod
+    def _nominal_posture(ik: "HandIK") -> np.ndarray:
+        """A pianist's hand: wrist flexed toward the keys, fingers curled at the knuckle and
+        the distal joints (the keys lie 10 cm below the fingertips at rest)."""
+        names = [a.name.split("_A_")[-1] for a in ik.hand.actuators]
+        nominal = {"WRJ1": 0.45, "WRJ2": 0.0, "THJ4": 0.8, "THJ2": 0.4}
+        q = np.zeros(ik.n)
+        for i, name in enumerate(names):
+            if name in nominal:
+                q[i] = nominal[name]
+            elif name.endswith("J3"):
+                q[i] = 0.6
+            elif name.endswith("J0"):
+                q[i] = 0.5
+        return np.clip(q, ik.low, ik.high)
+
+    # Geometry.
+
+    def _key_geometry(self, physics) -> None:
+        points, tops = [], []
+        for key in range(C.NUM_KEYS):
+            geom = physics.bind(self.task.piano.keys[key].geom[0])
+            centre, size = geom.xpos.copy(), geom.size
+            black = size[0] < 0.06
+            centre[0] = (centre[0] + BLACK_PRESS_X) if black else WHITE_PRESS_X
+            tops.append(centre[2] + size[2])
+            centre[2] = centre[2] + size[2]
+            points.append(centre)
+        self.key_points = np.array(points)  # press point on each key's top surface
+        self.key_is_black = np.array([physics.bind(self.task.piano.keys[k].geom[0]).size[0] < 0.06 for k in range(C.NUM_KEYS)])
+        self.key_tops = np.array(tops)
+
+    def _rest(self, physics) -> None:
+        """Fingertip places on the hand, measured at the reset pose."""
+        self.rest_tips = np.concatenate([physics.bind(h.fingertip_sites).xpos for h in
+                                         (self.task.right_hand, self.task.left_hand)]).copy()
+        # Where on the hand each fingertip presses: at rest, except the thumb, which reaches
+        # the keys only tucked under the palm, THUMB_TUCK toward the index finger.
+        self.press_offsets = self.rest_tips.copy()
+        for thumb, index in ((0, 1), (5, 6)):
+            self.press_offsets[thumb, 1] += THUMB_TUCK * np.sign(self.rest_tips[index, 1] - self.rest_tips[thumb, 1])
+        data = self._data
+        data.qpos[:] = physics.data.qpos
+        # d(fingertip y)/d(forearm_tx) per hand (+1 or -1: the hands are mirrored).
+        self.tx_sign = []
+        for ik in self.ik:
+            mujoco.mj_kinematics(self.model, data)
+            y0 = data.site_xpos[ik.site_ids, 1].copy()
+            ik.apply(data.qpos, np.eye(ik.n)[ik.forearm_tx] * 0.01)
+            mujoco.mj_kinematics(self.model, data)
+            self.tx_sign.append(float(np.sign(np.mean(data.site_xpos[ik.site_ids, 1] - y0))))
+            ik.apply(data.qpos, -np.eye(ik.n)[ik.forearm_tx] * 0.01)
+        self.rest_tx = [float(ik.coordinates(physics.data.qpos)[ik.forearm_tx]) for ik in self.ik]
+
+    def _plan_forearm(self, steps: int) -> np.ndarray:
+        """(2, steps) forearm_tx commands, moving each hand just in time (after HandelBot's
+        scripted wrist path): a hand stays where its last chord needed it (so held notes
+        stay down) until FOREARM_LEAD steps before its next chord, then goes there. A
+        chord's place is the mean over its notes of (key y - the finger's place y)."""
+        plan = np.zeros((2, steps))
+        for hand in (0, 1):
+            onsets: Dict[int, List[float]] = {}
+            for s in self.strokes:
+                if (s.finger >= 5) == bool(hand):
+                    onsets.setdefault(s.onset, []).append(self.key_points[s.key, 1] - self.press_offsets[s.finger, 1])
+            times = sorted(onsets)
+            shifts = [float(np.mean(onsets[o])) for o in times]
+            shift = shifts[0] if shifts else 0.0
+            i = 0  # index of the next chord
+            for t in range(steps):
+                while i < len(times) and times[i] < t:
+                    i += 1
+                last_onset = times[i - 1] if i > 0 else -steps
+                if i < len(times) and (times[i] - t <= FOREARM_LEAD or i == 0) and t > last_onset:
+                    shift = shifts[i]
+                elif i > 0:
+                    shift = shifts[i - 1]
+                plan[hand, t] = shift
+            ik = self.ik[hand]
+            tx = self.rest_tx[hand] + self.tx_sign[hand] * plan[hand]
+            plan[hand] = np.clip(tx, ik.low[ik.forearm_tx], ik.high[ik.forearm_tx])
+        return plan
+
+    # Planning one step.
+
+    def fingertip_targets(self, t: int, intensity: float):
+        """(10, 3) fingertip targets, their roles and strike drives (rad) for the action
+        applied during step t."""
+        targets, drives = np.zeros((10, 3)), np.zeros(10)
+        roles = []
+        for finger in range(10):
+            targets[finger], role, drives[finger] = self._finger_target(finger, t, intensity)
+            roles.append(role)
+        return targets, roles, drives
+
+    def _hand_shift(self, finger: int, t: int) -> float:
+        hand = 1 if finger >= 5 else 0
+        plan = self._forearm_plan[hand]
+        tx = plan[min(t, len(plan) - 1)]
+        return (tx - self.rest_tx[hand]) * self.tx_sign[hand]
+
+    def _out_of_reach(self, stroke: Stroke, t: int) -> bool:
+        needed = self.key_points[stroke.key, 1] - self.press_offsets[stroke.finger, 1]
+        return abs(needed - self._hand_shift(stroke.finger, t)) > HOLD_REACH
+
+    def _press_point(self, finger: int, key: int) -> np.ndarray:
+        point = self.key_points[key].copy()
+        if finger % 5 == 0 and not self.key_is_black[key]:
+            point[0] = THUMB_PRESS_X
+        return point
+
+    def next_strike(self, finger: int, t: int, intensity: float) -> Optional["Strike"]:
+        """The finger's stroke sounding or due at step t (not yet released), with the
+        strike chosen for it at intensity c; None when the finger has nothing left."""
+        for s in self._by_finger[finger]:
+            if s.release - RELEASE_LEAD <= t:
+                continue
+            g = int(rewards.command_velocity([s.velocity], intensity)[0])
+            lead, drive = self.calibration.strike_for(finger, g)
+            return Strike(s, g, lead, drive)
+        return None
+
+    def _finger_target(self, finger: int, t: int, intensity: float):
+        current, upcoming, lead, drive = None, None, 0, 0.0
+        strike = self.next_strike(finger, t, intensity)
+        if strike is not None:
+            lead, drive = strike.lead, strike.drive
+            if strike.stroke.onset - lead <= t:
+                current = strike.stroke
+            else:
+                upcoming = strike.stroke
+        if current is not None and t > current.onset and self._out_of_reach(current, t):
+            current = None  # the hand has moved on to its next chord: let the key go
+        if current is not None:
+            point = self._press_point(finger, current.key)
+            point[2] -= STRIKE_DEPTH if t <= current.onset else HOLD_DEPTH
+            return point, "press", drive if t == current.onset - lead else 0.0
+        if upcoming is not None and upcoming.onset - t <= NEAR_STEPS:
+            point = self._press_point(finger, upcoming.key)
+            point[2] += HOVER_HEIGHT
+            return point, "hover", 0.0
+        point = self.rest_tips[finger].copy()
+        point[1] += self._hand_shift(finger, t)
+        point[0] = REST_X
+        point[2] = self.key_tops.max() + HOVER_HEIGHT
+        return point, "rest", 0.0
+
+    # Acting.
+
+    def __call__(self, observation=None) -> np.ndarray:
+        return self.act()
+
+    def act(self) -> np.ndarray:
+        t = self.task.step_index
+        if t == 0:
+            self.reset()  # a new episode: no warm start from the last one
+        intensity = self.task.intensity
+        physics = self.env.physics
+        data = self._data
+        data.qpos[:] = physics.data.qpos
+        targets, roles, drives = self.fingertip_targets(t, intensity)
+        weights = np.array([ROLE_WEIGHTS[r] for r in roles])
+        action = np.zeros(self.env.action_dim, dtype=np.float64)
+        postures = []
+        now = min(t, self._forearm_plan.shape[1] - 1)
+        for hand, ik in enumerate(self.ik):
+            # Closed loop on the slides: where the hand is, moved on by the part of the way to
+            # its command that the slide servo covers in this step; warm start for the rest.
+            q = self._solution[hand].copy()
+            actual = ik.coordinates(data.qpos)
+            slides = [ik.forearm_tx, ik.forearm_ty]
+            command = np.array([self._forearm_plan[hand, now], FOREARM_TY])
+            q[slides] = actual[slides] + self._slide_reach * (command - actual[slides])
+            ik.set(data.qpos, q)
+            posture = self._nominal[hand].copy()
+            posture[[ik.forearm_tx, ik.forearm_ty]] = q[[ik.forearm_tx, ik.forearm_ty]]
+            pw = np.full(ik.n, POSTURE_WEIGHT)
+            pw[[ik.forearm_tx, ik.forearm_ty]] = FIXED_WEIGHT
+            postures.append((posture, pw))
+        for _ in range(IK_ITERATIONS):
+            mujoco.mj_kinematics(self.model, data)
+            mujoco.mj_comPos(self.model, data)
+            for hand, ik in enumerate(self.ik):
+                sl = slice(5 * hand, 5 * hand + 5)
+                dq = ik.step(self.model, data, targets[sl], weights[sl], *postures[hand])
+                ik.apply(data.qpos, dq)
+        for hand, ik in enumerate(self.ik):
+            q = ik.coordinates(data.qpos)
+            previous, self._solution[hand] = self._solution[hand], q.copy()
+            for finger in range(5):
+                drive = drives[5 * hand + finger]
+                if drive:
+                    idx = ik.finger_coordinates[finger]
+                    q[idx] += drive * (q[idx] - previous[idx])
+            q[ik.forearm_tx] = self._forearm_plan[hand, now]
+            q[ik.forearm_ty] = FOREARM_TY
+            actual = ik.coordinates(physics.data.qpos)
+            q = q + TRACKING_BOOST * (q - actual)
+            action[ik.action_slice] = q
+        t_sustain = min(t, len(self.task.targets.sustain) - 1)
+        action[-1] = float(self.task.targets.sustain[t_sustain] > 0)
+        return np.clip(action, self.env.action_low, self.env.action_high).astype(np.float32)

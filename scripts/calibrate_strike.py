@@ -1,0 +1,109 @@
+"""Measures how hard each finger strikes for each strike drive, in the simulator.
+
+For every finger (right thumb..little, left thumb..little) and every drive in a grid, a
+two-note song is played by the kinematic pianist: an anchor note at the start (so the
+song's trimmed start leaves the measured note a second of lead-in) and the measured
+note, a white key under that finger's place on the hand. The sensed MIDI velocity
+(Eq. 2) and the step the key crossed its threshold, relative to the written onset, are
+recorded. The result is written to cantabile_core/data/strike_calibration.json, which
+`kinematic.StrikeCalibration` inverts to choose a drive for a commanded velocity.
+
+    python scripts/calibrate_strike.py [--drives 0.05 0.1 ...] [--out PATH]
+"""
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from note_seq.protobuf import music_pb2
+from robopianist.music import midi_file
+
+from cantabile_core import kinematic, songs
+from cantabile_core.env import CantabileEnv, TaskConfig
+from cantabile_core.performance import atomic_write_bytes
+
+DRIVES = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0)
+LEADS = (1, 0)  # control steps the strike starts before the written onset
+MEASURED_AT_S = 1.5  # s after the anchor note: the hand has settled over the key
+NOTE_S = 0.4  # s held
+
+
+def probe_song(finger: int, pitch: int, velocity: int = 64) -> songs.Song:
+    seq = music_pb2.NoteSequence()
+    anchor_finger, anchor_pitch = (9, 24) if finger < 5 else (4, 105)  # far away, the other hand
+    seq.notes.add(pitch=anchor_pitch, start_time=0.0, end_time=0.2, velocity=velocity, part=anchor_finger)
+    seq.notes.add(pitch=pitch, start_time=MEASURED_AT_S, end_time=MEASURED_AT_S + NOTE_S, velocity=velocity, part=finger)
+    seq.total_time = MEASURED_AT_S + NOTE_S
+    return songs.Song(f"probe-f{finger}-p{pitch}", midi_file.MidiFile(seq=seq), "calibration probe")
+
+
+def rest_pitch(env: CantabileEnv, finger: int) -> int:
+    """The white key nearest the finger's rest place along the keyboard."""
+    physics = env.physics
+    hands = (env.task.right_hand, env.task.left_hand)
+    tip = physics.bind(hands[finger // 5].fingertip_sites[finger % 5]).xpos
+    best, best_d = None, np.inf
+    for key in range(88):
+        geom = physics.bind(env.task.piano.keys[key].geom[0])
+        if geom.size[0] < 0.06:
+            continue  # black
+        d = abs(float(geom.xpos[1]) - float(tip[1]))
+        if d < best_d:
+            best, best_d = key, d
+    return best + 21
+
+
+def measure(finger: int, pitch: int, lead: int, drive: float):
+    """(velocity, onset offset in steps) of one strike, or (0, None) if the key never sounded."""
+    env = CantabileEnv(probe_song(finger, pitch), TaskConfig(fingering="labels"))
+    observation = env.reset()
+    fixed = kinematic.StrikeCalibration([np.array([1.0])] * 10, [np.array([lead])] * 10, [np.array([drive])] * 10)
+    pianist = kinematic.KinematicPianist(env, calibration=fixed)
+    key = pitch - 21
+    stroke = [s for s in pianist.strokes if s.key == key][0]
+    while True:
+        result = env.step(pianist(observation))
+        observation = result.observation
+        if result.terminated or result.truncated:
+            break
+    for step, k, velocity, _ in env.task.performance.onsets:
+        if k == key and step >= stroke.onset - 3:
+            return velocity, step - stroke.onset
+    return 0, None
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--drives", type=float, nargs="+", default=list(DRIVES))
+    parser.add_argument("--fingers", type=int, nargs="+", default=list(range(10)))
+    parser.add_argument("--out", type=Path, default=kinematic.CALIBRATION_PATH)
+    args = parser.parse_args(argv)
+    env = CantabileEnv(probe_song(0, 60), TaskConfig(fingering="labels"))
+    env.reset()
+    rows = []
+    started = time.time()
+    for finger in args.fingers:
+        pitch = rest_pitch(env, finger)
+        for lead in LEADS:
+            for drive in sorted(args.drives):
+                velocity, offset = measure(finger, pitch, lead, float(drive))
+                rows.append({"finger": finger, "pitch": pitch, "lead": lead, "drive": drive,
+                             "velocity": int(velocity), "offset": offset})
+                print(f"finger {finger} pitch {pitch} lead {lead} drive {drive:.2f}: velocity {velocity:3d} "
+                      f"onset offset {offset}", flush=True)
+    kinematic.StrikeCalibration.from_measurements(rows)  # refuses a calibration a finger cannot use
+    data = {
+        "about": "one strike per row, played by the kinematic pianist on a two-note probe song; "
+                 "offset is the sensed onset's step minus the written one; written by scripts/calibrate_strike.py",
+        "measurements": rows,
+    }
+    atomic_write_bytes(args.out, (json.dumps(data, indent=0) + "\n").encode())
+    print(f"wrote {args.out} in {time.time() - started:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
