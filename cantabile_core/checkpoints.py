@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save
 
-from cantabile_core import __version__
+from cantabile_core import __version__, kinematic
 from cantabile_core.performance import atomic_write_bytes
 
 FORMAT_VERSION = 1
@@ -33,6 +33,35 @@ METRICS = "metrics.jsonl"
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message says why."""
+
+
+# A residual's base that is not stored as weights: the score-driven pianist, rebuilt from
+# the song. Its config records the strike calibration's hash and the controller's
+# constants, so a residual trained on one calibration is never replayed on another.
+KINEMATIC_BASE = "kinematic"
+
+
+def kinematic_base_config(song_name: str) -> dict:
+    return {"path": KINEMATIC_BASE, "method": KINEMATIC_BASE, "steps": 0, "song": song_name,
+            "kinematic": kinematic.fingerprint()}
+
+
+def check_kinematic_base(base: dict) -> None:
+    """Refuses a residual whose kinematic base was calibrated or tuned differently."""
+    saved, now = base.get("kinematic", {}), kinematic.fingerprint()
+    changed = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+    if changed:
+        raise CheckpointError(
+            f"its kinematic base was built with another {' and '.join(changed)} "
+            f"(saved {[saved.get(k) for k in changed]}, now {[now.get(k) for k in changed]}); "
+            "retrain the residual on the current kinematic pianist"
+        )
+
+
+def kinematic_base(env):
+    """The frozen kinematic base for `env` (the pianist needs the env's physics after a reset)."""
+    env.reset()
+    return kinematic.KinematicPianist(env)
 
 
 @dataclass
@@ -153,14 +182,21 @@ def policy_from(config: dict, tensors: Dict[str, torch.Tensor], env) -> Callable
 
     if config.get("residual"):
         res = config["residual"]
-        base = build_actor(config, tensors, "base")
         actor = build_actor(config, tensors, "actor", extra_dim=env.action_dim)
         mask = np.asarray(res["mask"], dtype=np.float32)
+        if res["base"]["method"] == KINEMATIC_BASE:
+            check_kinematic_base(res["base"])
+            pianist = kinematic_base(env)
+
+            def base_action(o: torch.Tensor) -> torch.Tensor:
+                return torch.as_tensor(pianist.act()).unsqueeze(0)
+        else:
+            base_action = build_actor(config, tensors, "base").mean_action
 
         @torch.no_grad()
         def policy(observation: np.ndarray) -> np.ndarray:
             o = torch.as_tensor(observation, dtype=torch.float32).unsqueeze(0)
-            a_base = base.mean_action(o)
+            a_base = base_action(o)
             a_res = actor.mean_action(o, a_base)
             return residual.compose(a_base[0].numpy(), a_res[0].numpy(), mask, env.action_low, env.action_high, res["alpha"])
 

@@ -22,7 +22,8 @@ class EvalError(ValueError):
 
 def method_label(config: dict) -> str:
     if config.get("residual"):
-        return f"residual_{'rp' if config['residual']['base']['method'] == 'robopianist' else 'e2e'}"
+        base = config["residual"]["base"]["method"]
+        return "residual_" + {"robopianist": "rp", "kinematic": "kinematic"}.get(base, "e2e")
     label = config["method"]
     label += "_ir" if config.get("intensity_randomization") else ""
     # trained with the song's fingering labels hidden (discovered fingering on a labelled song)
@@ -124,18 +125,47 @@ def format_table(rows: List[Dict], taus=None) -> str:
     return "\n".join(lines)
 
 
-def intensity_sweep(song, checkpoint: Path, levels: Sequence[float] = SWEEP) -> Dict:
-    """Achieved intensity (mean realised / mean written velocity over matched onsets) per c."""
-    ckpt = load(checkpoint)
-    rows = [_sweep_level(song, ckpt, float(c)) for c in levels]
+def untrained_rollout(song, name: str, intensity: float = 1.0, fingering: str = "auto",
+                      seed: int = 0) -> Tuple[rollout.RolloutResult, CantabileEnv]:
+    """One rollout of a policy that needs no checkpoint (the kinematic pianist, say)."""
+    try:
+        env, policy = rollout.build_policy(name, song, intensity, seed, fingering)
+    except ValueError as error:
+        raise EvalError(f"{name} cannot play {song.name}: {error}") from None
+    return rollout.rollout(env, policy, seed=seed), env
+
+
+def evaluate_untrained(song, name: str, fingering: str = "auto", taus: Optional[Sequence[float]] = None) -> Dict:
+    """A table row for an untrained policy: `kinematic` with the song's labels, `kinematic_ot`
+    with fingering discovered (labels hidden)."""
+    result, env = untrained_rollout(song, name, fingering=fingering)
+    label = name + ("_ot" if env.task.fingering_mode == "ot" and song.has_fingering else "")
+    row = {"checkpoint": None, "method": label, "policy": name, "fingering": fingering, "train_steps": 0,
+           "seed": 0, **result.metrics()}
+    ref = metrics.onsets_of(metrics.notes_of(result.reference_midi()))
+    perf = metrics.onsets_of(metrics.notes_of(result.performance_midi()))
+    for tau in taus or ():
+        row[f"velocity_f1@{tau:g}"] = metrics.onset_metrics(ref, perf, tau)["velocity_f1"]
+    row["relative"] = {}
+    return row
+
+
+def intensity_sweep(song, source, levels: Sequence[float] = SWEEP) -> Dict:
+    """Achieved intensity (mean realised / mean written velocity over matched onsets) per c,
+    for a checkpoint directory or an untrained policy's name (`kinematic`)."""
+    if isinstance(source, str) and source in rollout.UNTRAINED_POLICIES:
+        play = lambda c: untrained_rollout(song, source, c)
+    else:
+        ckpt = load(source)
+        play = lambda c: checkpoint_rollout(song, ckpt, c)
+    rows = [_sweep_level(*play(float(c)), float(c)) for c in levels]
     pairs = [(r["commanded"], r["achieved"]) for r in rows if r["achieved"] is not None]
     slope = float(np.polyfit(*zip(*pairs), 1)[0]) if len(pairs) >= 2 else None
-    return {"checkpoint": str(checkpoint), "song": song.name, "rows": rows, "slope": slope}
+    return {"checkpoint": str(source), "song": song.name, "rows": rows, "slope": slope}
 
 
-def _sweep_level(song, ckpt, c: float) -> Dict:
+def _sweep_level(result: rollout.RolloutResult, env: CantabileEnv, c: float) -> Dict:
     """One rollout at commanded intensity c; achieved = mean realised / mean written velocity."""
-    result, env = checkpoint_rollout(song, ckpt, c)
     onset_velocity = env.task.targets.onset_velocity
     ref = metrics.onsets_of(metrics.notes_of(result.reference_midi()))
     perf = metrics.onsets_of(metrics.notes_of(result.performance_midi()))

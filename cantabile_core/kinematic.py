@@ -5,7 +5,7 @@ A base policy that needs no training. At every 50 ms control step it
 1. **plans** where each of the ten fingertips should be, from the score and its
    fingering (`plan_strokes`):
    * a finger whose next note is due is driven through its key, with a strike (how
-     early it starts, how hard its first step overshoots) chosen for the commanded
+     early it starts, how hard its servo is driven) chosen for the commanded
      velocity g_cmd = clip(round(c g), 1, 127) (`StrikeCalibration`);
    * a finger holding a key keeps it at `HOLD_DEPTH` until the written release;
    * a finger whose next note is near hovers `HOVER_HEIGHT` above that key;
@@ -31,34 +31,41 @@ reached, so a finger held back by a key or pushed off course is corrected next s
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
+import bisect
 import hashlib
 import json
 
 import mujoco
 import numpy as np
+import scipy.linalg
 
 from cantabile_core import constants as C
 from cantabile_core import fingering as fingering_lib
 from cantabile_core import rewards
 
 # --- Constants of the controller, each with its reason ---------------------------------
+# Geometry and servo figures are measured on the model; the gains and margins among them
+# (boosts, heights, depths, leads, the thumb's tuck) were then chosen by
+# scripts/tune_kinematic.py, a random search scored on all three bundled songs.
 
 HOVER_HEIGHT = 0.015  # m above a key's top; over a white key's front no black key is in the way
 STRIKE_DEPTH = 0.025  # m below the top: where a striking fingertip is aimed
 HOLD_DEPTH = 0.02  # m below the top: a held key's target (the finger servos are too weak to hold it from the top)
 RELEASE_LEAD = 1  # steps before the written release that the finger starts to lift
 NEAR_STEPS = 12  # a finger whose next note is within 0.6 s waits over that key
-HOLD_REACH = 0.03  # m: a held key this far from where the hand's place puts its finger is let go (the finger would drag over the keys)
-FOREARM_LEAD = 3  # steps: the boosted slide servo's time constant is 67.5 / (300 x 3) = 75 ms; 3 of them settle it
+HOLD_REACH = 0.02  # m: a key is let go once the hand's place moves this far from where it was struck (the finger would drag over the keys)
+SLIDE_DELAY = 4  # steps the slide command runs ahead of the plan: a critically damped servo at 8.9 rad/s lags a ramp by 2 / 8.9 s
+TRAVEL_STEPS = 4  # a hand leaves a chord at least this many steps (0.2 s) before the next one
+ARRIVE_EARLY = 1  # and arrives this many steps before it
 WHITE_PRESS_X = 0.035  # m, world x on a white key: in front of the black keys (their front is at +0.015)
 THUMB_PRESS_X = 0.06  # m: the thumb sits 9 cm nearer the player than the fingers and reaches the keys' front
 # m: the thumb's tip gets 1 cm below a key top only 4-10 cm from its rest place toward the
 # index finger (sampled joint configurations, forearm_ty 0.04), so it strikes tucked under.
-THUMB_TUCK = 0.055
+THUMB_TUCK = 0.04
 BLACK_PRESS_X = 0.015  # m from its centre (-0.03, half-length 0.045): the black key's front half
-IK_ITERATIONS = 3
-IK_DAMPING = 1e-3
-POSTURE_WEIGHT = 0.03
+IK_ITERATIONS = 2  # per control step, warm-started from the last step's solution
+IK_DAMPING = 1e-3  # lambda^2 in the damped least squares normal equations
+POSTURE_WEIGHT = 0.03  # pull toward a pianist's curled hand, which resolves the 19 - 15 spare coordinates
 # IK weights on (x along the key, y across the keys, z height) per fingertip role: y picks
 # the key; a resting fingertip only has to stay clear of the keys.
 ROLE_WEIGHTS = {
@@ -67,8 +74,11 @@ ROLE_WEIGHTS = {
     "rest": np.array([0.1, 0.3, 1.0]),
 }
 REST_X = 0.02  # m: a resting fingertip over the white keys, short of the black keys' front (+0.015)
-FOREARM_TY = 0.04  # m toward the fallboard: the middle of its [0, 0.06] travel, where thumb and little finger both reach the keys
-TRACKING_BOOST = 2.0  # command q + b (q - q_actual): the servos' effective stiffness times (1 + b), their lag / (1 + b)
+# forearm_ty (m toward the fallboard, travel [0, 0.06]) per chord: the fingers reach the
+# white keys' front (x 0.035) best near 0, the thumb reaches any white key only from 0.02 on.
+FOREARM_TY = 0.01  # chords without the thumb
+FOREARM_TY_THUMB = 0.035  # chords with the thumb
+TRACKING_BOOST = 1.5  # command q + b (q - q_actual): the servos' effective stiffness times (1 + b), their lag / (1 + b)
 FIXED_WEIGHT = 10.0  # posture weight that keeps a coordinate where the simulator has it (the slides)
 
 
@@ -160,10 +170,12 @@ class StrikeCalibration:
     measured by `scripts/calibrate_strike.py`, inverted by interpolation.
 
     A strike is (lead, drive): it starts `lead` control steps before the written onset
-    (0 or 1), and on its first step the striking finger's joint targets overshoot the
-    IK solution by `drive` times the step it made, q_cmd = q + drive (q - q_previous).
-    Only strikes that landed in the written onset's step are kept: soft ones need the
-    extra step of lead, loud ones arrive within one."""
+    (0 or 1), and until the onset the striking finger's joint targets lead the IK
+    solution by `drive` times the finger's tracking error, q_cmd = q + drive (q - q_actual)
+    (the other joints use TRACKING_BOOST): a small drive lets the weak servo bring the
+    finger down slowly (soft), a large one drives it hard (loud). Only strikes that landed
+    in the written onset's step are kept: soft ones need the extra step of lead, loud
+    ones arrive within one."""
 
     velocities: List[np.ndarray]  # per finger: (n,) measured velocities, increasing
     leads: List[np.ndarray]  # per finger: (n,) lead of each
@@ -232,8 +244,19 @@ class StrikeCalibration:
 CALIBRATION_PATH = Path(__file__).parent / "data" / "strike_calibration.json"
 
 
-def calibration_hash(path: Path = CALIBRATION_PATH) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16] if Path(path).is_file() else "uncalibrated"
+def calibration_hash(path: Optional[Path] = None) -> str:
+    path = Path(path if path is not None else CALIBRATION_PATH)
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "uncalibrated"
+
+
+def fingerprint() -> Dict[str, str]:
+    """What defines the pianist a residual trains on: the strike calibration file and the
+    controller's constants (a residual learnt on one is not valid on another)."""
+    constants = {name: value for name, value in globals().items()
+                 if name.isupper() and isinstance(value, (int, float, dict)) and not name.startswith("_")}
+    text = json.dumps({k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in sorted(constants.items())},
+                      sort_keys=True, default=lambda v: v.tolist())
+    return {"calibration": calibration_hash(), "controller": hashlib.sha256(text.encode()).hexdigest()[:16]}
 
 
 # --- IK over one hand --------------------------------------------------------------------
@@ -249,7 +272,6 @@ class HandIK:
         self.action_slice = action_slice
         self.site_ids = np.asarray(physics.bind(hand.fingertip_sites).element_id, dtype=np.int64)
         columns: List[List[Tuple[int, float]]] = []  # per coordinate: (dof, weight)
-        qpos: List[List[int]] = []
         low, high = [], []
         for actuator in hand.actuators:
             b = physics.bind(actuator)
@@ -258,12 +280,9 @@ class HandIK:
             if actuator.joint is not None:
                 j = physics.bind(actuator.joint)
                 columns.append([(int(j.dofadr), 1.0)])
-                qpos.append([int(j.qposadr)])
             else:  # tendon J1 + J2: both joints move by half the coordinate's change
                 joints = [physics.bind(t.joint) for t in actuator.tendon.joint]
                 columns.append([(int(j.dofadr), 0.5) for j in joints])
-                qpos.append([int(j.qposadr) for j in joints])
-        self.columns, self.qpos_adr = columns, qpos
         self.low, self.high = np.array(low), np.array(high)
         self.n = len(columns)
         names = [a.name for a in hand.actuators]
@@ -272,50 +291,45 @@ class HandIK:
         prefixes = ("TH", "FF", "MF", "RF", "LF")
         self.finger_coordinates = [np.array([i for i, n in enumerate(names) if n.split("_A_")[-1].startswith(p)])
                                    for p in prefixes]
-        self.is_finger_dof = np.array([not (n.startswith("forearm") or "_WRJ" in n) for n in names])
         dofs = sorted({d for c in columns for d, _ in c})
-        self._dofs = np.array(dofs)
-        # Map from the reduced dof list to coordinates: (n_dofs_used, n) matrix.
-        self._select = np.zeros((model.nv, self.n))
+        self._dofs = np.array(dofs)  # the hand's joints (hinges and slides: qpos and dof addresses agree)
+        # (joints, coordinates): a coordinate's change moves a tendon's two joints by half each.
+        self._select = np.zeros((len(dofs), self.n))
         for i, c in enumerate(columns):
             for dof, w in c:
-                self._select[dof, i] = w
-        self._select = self._select[self._dofs]
+                self._select[dofs.index(dof), i] = w
+        self._sum = (self._select > 0).astype(np.float64)  # a coordinate is the sum of its joints
         self._jac = np.zeros((3, model.nv))
+        self._jac_rows = np.zeros((15, len(dofs)))
 
     def coordinates(self, qpos: np.ndarray) -> np.ndarray:
-        return np.array([sum(qpos[a] for a in adr) for adr in self.qpos_adr])
+        return qpos[self._dofs] @ self._sum
 
     def set(self, qpos: np.ndarray, coordinates: np.ndarray) -> None:
         """Writes coordinates into qpos (a tendon's J1 + J2 split evenly)."""
-        for adr, value in zip(self.qpos_adr, coordinates):
-            for a in adr:
-                qpos[a] = value / len(adr)
+        qpos[self._dofs] = self._select @ coordinates
 
     def apply(self, qpos: np.ndarray, dq: np.ndarray) -> None:
-        for adr, step in zip(self.qpos_adr, dq):
-            for a in adr:
-                qpos[a] += step / len(adr)
+        qpos[self._dofs] += self._select @ dq
 
     def jacobians(self, model, data) -> np.ndarray:
-        """(5, 3, n) fingertip Jacobians in the hand's coordinates."""
-        out = np.empty((5, 3, self.n))
+        """(15, n) fingertip position Jacobians (5 sites x xyz) in the hand's coordinates."""
         for i, sid in enumerate(self.site_ids):
             mujoco.mj_jacSite(model, data, self._jac, None, int(sid))
-            out[i] = self._jac[:, self._dofs] @ self._select
-        return out
+            self._jac_rows[3 * i : 3 * i + 3] = self._jac[:, self._dofs]
+        return self._jac_rows @ self._select
 
     def step(self, model, data, targets: np.ndarray, weights: np.ndarray, posture: np.ndarray,
              posture_weights: np.ndarray) -> np.ndarray:
         """One damped least squares step on the data's current kinematics; returns dq."""
         q = self.coordinates(data.qpos)
-        jac = self.jacobians(model, data).reshape(15, self.n)
+        jac = self.jacobians(model, data)
         error = (targets - data.site_xpos[self.site_ids]).reshape(15)
         w = weights.reshape(15)
-        a = np.concatenate([w[:, None] * jac, np.diag(posture_weights)])
-        b = np.concatenate([w * error, posture_weights * (posture - q)])
-        h = a.T @ a + IK_DAMPING * np.eye(self.n)
-        dq = np.linalg.solve(h, a.T @ b)
+        wj = w[:, None] * jac
+        p2 = posture_weights**2
+        h = wj.T @ wj + np.diag(p2 + IK_DAMPING)
+        dq = np.linalg.solve(h, wj.T @ (w * error) + p2 * (posture - q))
         # Stay inside the actuator box.
         return np.clip(q + dq, self.low, self.high) - q
 
@@ -352,14 +366,25 @@ class KinematicPianist:
             self.strokes = strokes_discovered(targets, self.key_points, self.press_offsets)
         self.fingering_mode = mode
         self._by_finger: List[List[Stroke]] = [[s for s in self.strokes if s.finger == f] for f in range(10)]
+        self._lift_steps = [[s.release - RELEASE_LEAD for s in mine] for mine in self._by_finger]
+        self._strikes: Dict[Tuple[int, int, float], Strike] = {}
         self._forearm_plan = self._plan_forearm(targets.steps)
         self._nominal = [self._nominal_posture(ik) for ik in self.ik]
-        # Fraction of a commanded slide move done in one control step: a first-order servo
-        # with time constant damping / (kp (1 + boost)).
-        slide = physics.bind(self.task.right_hand.actuators[self.ik[0].forearm_tx])
-        damping = float(physics.bind(self.task.right_hand.actuators[self.ik[0].forearm_tx].joint).damping[0])
-        tau = damping / (float(slide.gainprm[0]) * (1.0 + TRACKING_BOOST))
-        self._slide_reach = 1.0 - np.exp(-C.CONTROL_TIMESTEP / tau)
+        # The slide servo over one control step, x(t + dt) = Phi x(t) + Gamma u: its gain
+        # (300 N/m), the joint's damping (67.5 N s/m) and the mass it moves (the forearm
+        # and hand, ~3.8 kg, read from the mass matrix): critically damped, 0.11 s.
+        slide = self.task.right_hand.actuators[self.ik[0].forearm_tx]
+        kp = float(physics.bind(slide).gainprm[0])
+        dof = int(physics.bind(slide.joint).dofadr)
+        damping = float(physics.model.dof_damping[dof])
+        inertia = np.zeros((physics.model.nv, physics.model.nv))
+        mujoco.mj_fullM(self.model, physics.data.ptr, inertia)
+        mass = float(inertia[dof, dof])
+        system = np.array([[0.0, 1.0], [-kp / mass, -damping / mass]])
+        self._slide_phi = scipy.linalg.expm(system * C.CONTROL_TIMESTEP)
+        self._slide_gamma = (np.eye(2) - self._slide_phi) @ np.linalg.solve(system, np.array([0.0, kp / mass])) * -1
+        self._slide_dofs = [[int(ik._dofs[list(ik._select[:, c]).index(1.0)]) for c in (ik.forearm_tx, ik.forearm_ty)]
+                            for ik in self.ik]
         self.reset()
 
     def reset(self) -> None:
@@ -421,40 +446,65 @@ class KinematicPianist:
         self.rest_tx = [float(ik.coordinates(physics.data.qpos)[ik.forearm_tx]) for ik in self.ik]
 
     def _plan_forearm(self, steps: int) -> np.ndarray:
-        """(2, steps) forearm_tx commands, moving each hand just in time (after HandelBot's
-        scripted wrist path): a hand stays where its last chord needed it (so held notes
-        stay down) until FOREARM_LEAD steps before its next chord, then goes there. A
-        chord's place is the mean over its notes of (key y - the finger's place y)."""
-        plan = np.zeros((2, steps))
+        """(2, steps, 2): where each hand's forearm (tx, ty) should be at each step (after
+        HandelBot's scripted wrist path). A chord's place is the mean over its notes of
+        (key y - the finger's place y), with ty at FOREARM_TY_THUMB when the thumb plays in
+        it. The hand holds a chord's place while any of its keys is held, then glides
+        (a cosine ramp) to the next chord's place, arriving ARRIVE_EARLY steps before it;
+        it leaves no later than TRAVEL_STEPS before the next chord, so a held key is let go
+        for a leap rather than the leap arriving late."""
+        plan = np.zeros((2, steps, 2))
         for hand in (0, 1):
-            onsets: Dict[int, List[float]] = {}
+            chords: Dict[int, List[Stroke]] = {}
             for s in self.strokes:
                 if (s.finger >= 5) == bool(hand):
-                    onsets.setdefault(s.onset, []).append(self.key_points[s.key, 1] - self.press_offsets[s.finger, 1])
-            times = sorted(onsets)
-            shifts = [float(np.mean(onsets[o])) for o in times]
-            shift = shifts[0] if shifts else 0.0
-            i = 0  # index of the next chord
-            for t in range(steps):
-                while i < len(times) and times[i] < t:
-                    i += 1
-                last_onset = times[i - 1] if i > 0 else -steps
-                if i < len(times) and (times[i] - t <= FOREARM_LEAD or i == 0) and t > last_onset:
-                    shift = shifts[i]
-                elif i > 0:
-                    shift = shifts[i - 1]
-                plan[hand, t] = shift
+                    chords.setdefault(s.onset, []).append(s)
+            times = sorted(chords)
+            if not times:
+                plan[hand, :, 0], plan[hand, :, 1] = self.rest_tx[hand], FOREARM_TY
+                continue
+            places = np.array([[np.mean([self.key_points[s.key, 1] - self.press_offsets[s.finger, 1] for s in chords[o]]),
+                                FOREARM_TY_THUMB if any(s.finger % 5 == 0 for s in chords[o]) else FOREARM_TY]
+                               for o in times])
+            free = [max(s.release - RELEASE_LEAD for s in chords[o]) for o in times]
+            path = np.repeat(places[:1], steps, axis=0)
+            for i, onset in enumerate(times):
+                path[onset:] = places[i]
+                if i + 1 == len(times):
+                    break
+                following = times[i + 1]
+                arrive = max(following - ARRIVE_EARLY, onset + 1)
+                depart = min(max(onset + 1, min(free[i], following - TRAVEL_STEPS)), arrive)
+                path[onset:depart] = places[i]
+                span = np.arange(depart, min(arrive, steps))
+                if len(span):
+                    w = 0.5 - 0.5 * np.cos(np.pi * (span - depart + 1) / (arrive - depart + 1))
+                    path[span] = places[i] + w[:, None] * (places[i + 1] - places[i])
+                path[arrive:] = places[i + 1]
             ik = self.ik[hand]
-            tx = self.rest_tx[hand] + self.tx_sign[hand] * plan[hand]
-            plan[hand] = np.clip(tx, ik.low[ik.forearm_tx], ik.high[ik.forearm_tx])
+            tx = self.rest_tx[hand] + self.tx_sign[hand] * path[:, 0]
+            plan[hand, :, 0] = np.clip(tx, ik.low[ik.forearm_tx], ik.high[ik.forearm_tx])
+            plan[hand, :, 1] = np.clip(path[:, 1], ik.low[ik.forearm_ty], ik.high[ik.forearm_ty])
         return plan
+
+    def _slide_command(self, hand: int, t: int) -> np.ndarray:
+        """The slides' command at step t: the planned place SLIDE_DELAY steps ahead, so the
+        lagging servo is where the plan wants it on time."""
+        plan = self._forearm_plan[hand]
+        return plan[min(t + SLIDE_DELAY, len(plan) - 1)]
+
+    def _slide_prediction(self, position: np.ndarray, velocity: np.ndarray, command: np.ndarray) -> np.ndarray:
+        """Where the slides will be at the end of this control step: the slide servo
+        (m x'' = kp (u - x) - d x') solved exactly over one step from the present state."""
+        state = np.stack([position, velocity])  # (2, slides)
+        return (self._slide_phi @ state + self._slide_gamma[:, None] * command)[0]
 
     # Planning one step.
 
     def fingertip_targets(self, t: int, intensity: float):
-        """(10, 3) fingertip targets, their roles and strike drives (rad) for the action
-        applied during step t."""
-        targets, drives = np.zeros((10, 3)), np.zeros(10)
+        """(10, 3) fingertip targets, their roles, and each striking finger's drive (NaN
+        for a finger not striking) for the action applied during step t."""
+        targets, drives = np.zeros((10, 3)), np.full(10, np.nan)
         roles = []
         for finger in range(10):
             targets[finger], role, drives[finger] = self._finger_target(finger, t, intensity)
@@ -464,12 +514,12 @@ class KinematicPianist:
     def _hand_shift(self, finger: int, t: int) -> float:
         hand = 1 if finger >= 5 else 0
         plan = self._forearm_plan[hand]
-        tx = plan[min(t, len(plan) - 1)]
+        tx = plan[min(t, len(plan) - 1), 0]
         return (tx - self.rest_tx[hand]) * self.tx_sign[hand]
 
     def _out_of_reach(self, stroke: Stroke, t: int) -> bool:
-        needed = self.key_points[stroke.key, 1] - self.press_offsets[stroke.finger, 1]
-        return abs(needed - self._hand_shift(stroke.finger, t)) > HOLD_REACH
+        """Whether the hand has left (or not yet reached) the place it plays `stroke` from."""
+        return abs(self._hand_shift(stroke.finger, t) - self._hand_shift(stroke.finger, stroke.onset)) > HOLD_REACH
 
     def _press_point(self, finger: int, key: int) -> np.ndarray:
         point = self.key_points[key].copy()
@@ -477,19 +527,25 @@ class KinematicPianist:
             point[0] = THUMB_PRESS_X
         return point
 
+    def forget_strikes(self) -> None:
+        """Drops the strikes chosen so far (after the calibration is replaced)."""
+        self._strikes.clear()
+
     def next_strike(self, finger: int, t: int, intensity: float) -> Optional["Strike"]:
         """The finger's stroke sounding or due at step t (not yet released), with the
         strike chosen for it at intensity c; None when the finger has nothing left."""
-        for s in self._by_finger[finger]:
-            if s.release - RELEASE_LEAD <= t:
-                continue
-            g = int(rewards.command_velocity([s.velocity], intensity)[0])
-            lead, drive = self.calibration.strike_for(finger, g)
-            return Strike(s, g, lead, drive)
-        return None
+        strokes = self._by_finger[finger]
+        i = bisect.bisect_right(self._lift_steps[finger], t)  # the first stroke not yet lifted off
+        if i == len(strokes):
+            return None
+        key = (finger, i, intensity)
+        if key not in self._strikes:
+            g = int(rewards.command_velocity([strokes[i].velocity], intensity)[0])
+            self._strikes[key] = Strike(strokes[i], g, *self.calibration.strike_for(finger, g))
+        return self._strikes[key]
 
     def _finger_target(self, finger: int, t: int, intensity: float):
-        current, upcoming, lead, drive = None, None, 0, 0.0
+        current, upcoming, lead, drive = None, None, 0, np.nan
         strike = self.next_strike(finger, t, intensity)
         if strike is not None:
             lead, drive = strike.lead, strike.drive
@@ -502,16 +558,16 @@ class KinematicPianist:
         if current is not None:
             point = self._press_point(finger, current.key)
             point[2] -= STRIKE_DEPTH if t <= current.onset else HOLD_DEPTH
-            return point, "press", drive if t == current.onset - lead else 0.0
-        if upcoming is not None and upcoming.onset - t <= NEAR_STEPS:
+            return point, "press", drive if t <= current.onset else np.nan
+        if upcoming is not None and upcoming.onset - t <= NEAR_STEPS and not self._out_of_reach(upcoming, t):
             point = self._press_point(finger, upcoming.key)
             point[2] += HOVER_HEIGHT
-            return point, "hover", 0.0
+            return point, "hover", np.nan
         point = self.rest_tips[finger].copy()
         point[1] += self._hand_shift(finger, t)
         point[0] = REST_X
         point[2] = self.key_tops.max() + HOVER_HEIGHT
-        return point, "rest", 0.0
+        return point, "rest", np.nan
 
     # Acting.
 
@@ -530,15 +586,14 @@ class KinematicPianist:
         weights = np.array([ROLE_WEIGHTS[r] for r in roles])
         action = np.zeros(self.env.action_dim, dtype=np.float64)
         postures = []
-        now = min(t, self._forearm_plan.shape[1] - 1)
         for hand, ik in enumerate(self.ik):
             # Closed loop on the slides: where the hand is, moved on by the part of the way to
             # its command that the slide servo covers in this step; warm start for the rest.
             q = self._solution[hand].copy()
             actual = ik.coordinates(data.qpos)
             slides = [ik.forearm_tx, ik.forearm_ty]
-            command = np.array([self._forearm_plan[hand, now], FOREARM_TY])
-            q[slides] = actual[slides] + self._slide_reach * (command - actual[slides])
+            command = self._slide_command(hand, t)
+            q[slides] = self._slide_prediction(actual[slides], physics.data.qvel[self._slide_dofs[hand]], command)
             ik.set(data.qpos, q)
             posture = self._nominal[hand].copy()
             posture[[ik.forearm_tx, ik.forearm_ty]] = q[[ik.forearm_tx, ik.forearm_ty]]
@@ -554,16 +609,15 @@ class KinematicPianist:
                 ik.apply(data.qpos, dq)
         for hand, ik in enumerate(self.ik):
             q = ik.coordinates(data.qpos)
-            previous, self._solution[hand] = self._solution[hand], q.copy()
+            self._solution[hand] = q.copy()
+            boost = np.full(ik.n, TRACKING_BOOST)
             for finger in range(5):
                 drive = drives[5 * hand + finger]
-                if drive:
-                    idx = ik.finger_coordinates[finger]
-                    q[idx] += drive * (q[idx] - previous[idx])
-            q[ik.forearm_tx] = self._forearm_plan[hand, now]
-            q[ik.forearm_ty] = FOREARM_TY
+                if not np.isnan(drive):  # striking: the calibrated boost sets how fast it goes down
+                    boost[ik.finger_coordinates[finger]] = drive
             actual = ik.coordinates(physics.data.qpos)
-            q = q + TRACKING_BOOST * (q - actual)
+            q = q + boost * (q - actual)
+            q[[ik.forearm_tx, ik.forearm_ty]] = self._slide_command(hand, t)
             action[ik.action_slice] = q
         t_sustain = min(t, len(self.task.targets.sustain) - 1)
         action[-1] = float(self.task.targets.sustain[t_sustain] > 0)

@@ -29,7 +29,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Union
 
 import numpy as np
 import torch
@@ -41,6 +41,7 @@ from cantabile_core.env import CantabileEnv, TaskConfig
 from cantabile_core.performance import atomic_write_bytes
 
 METHODS = ("robopianist", "e2e", "residual")
+KINEMATIC_BASE = checkpoints.KINEMATIC_BASE
 PROTOCOLS = {
     # steps per method: baselines run `baseline`, a residual runs `residual` on the base
     # saved at `base` (= 8/11 of the baseline run).
@@ -94,8 +95,9 @@ class TrainConfig:
     protocol: str = "cpu"
     seed: int = 0
     intensity_randomization: bool = False
-    base: Optional[Path] = None
-    """base checkpoint for --method residual"""
+    base: Optional[Union[Path, str]] = None
+    """base for --method residual: a checkpoint directory, or "kinematic" (the
+    score-driven pianist, rebuilt from the song rather than stored as weights)"""
     utd: int = 1
     """updates per environment step"""
     workers: int = 1
@@ -127,12 +129,14 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
+        if self.base is not None and str(self.base) != KINEMATIC_BASE:
+            self.base = Path(self.base)
         if self.method not in METHODS:
             raise TrainError(f"unknown method {self.method!r}; valid: {', '.join(METHODS)}")
         if self.protocol not in PROTOCOLS:
             raise TrainError(f"unknown protocol {self.protocol!r}; valid: {', '.join(PROTOCOLS)}")
         if self.method == "residual" and self.base is None:
-            raise TrainError("--method residual needs --base CHECKPOINT (a robopianist or e2e checkpoint)")
+            raise TrainError("--method residual needs --base CHECKPOINT (a robopianist or e2e checkpoint) or --base kinematic")
         if self.method != "residual" and self.base is not None:
             raise TrainError(f"--base is only for --method residual, not {self.method!r}")
         if self.steps is None:
@@ -175,6 +179,10 @@ class TrainConfig:
         d["out"], d["base"] = str(self.out), (str(self.base) if self.base else None)
         return d
 
+    @property
+    def kinematic_base(self) -> bool:
+        return self.method == "residual" and str(self.base) == KINEMATIC_BASE
+
 
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
@@ -208,9 +216,12 @@ class Acting:
         self.residual = config.method == "residual"
         act_dim = env.action_dim
         if self.residual:
-            self.base = sac_lib.Actor(env.observation_dim, act_dim, env.action_low, env.action_high, config.sac)
-            self.base.load_state_dict(base_state)
-            self.base.eval()
+            if config.kinematic_base:
+                self.base = checkpoints.kinematic_base(env)
+            else:
+                self.base = sac_lib.Actor(env.observation_dim, act_dim, env.action_low, env.action_high, config.sac)
+                self.base.load_state_dict(base_state)
+                self.base.eval()
             self.actor = sac_lib.Actor(env.observation_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), config.sac, None, act_dim)
             self.mask = residual.action_mask(env.action_names, config.residual_mask)
             self.alpha = config.residual_alpha
@@ -222,7 +233,9 @@ class Acting:
     def base_action(self, obs: np.ndarray) -> Optional[np.ndarray]:
         if not self.residual:
             return None
-        return self.base.mean_action(torch.as_tensor(obs).unsqueeze(0))[0].numpy()
+        if isinstance(self.base, sac_lib.Actor):
+            return self.base.mean_action(torch.as_tensor(obs).unsqueeze(0))[0].numpy()
+        return self.base(obs)  # the kinematic pianist reads the env's state; called once per step
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, a_base: Optional[np.ndarray], random: bool, rng: np.random.Generator):
@@ -391,7 +404,11 @@ class Trainer:
         env = self.eval_env
         self.base_state, self.base_config = None, None
         extra_dim = 0
-        if config.method == "residual":
+        if config.kinematic_base:
+            self.base_config = checkpoints.kinematic_base_config(self.song.name)
+            extra_dim = env.action_dim
+            low, high = -np.ones(env.action_dim), np.ones(env.action_dim)
+        elif config.method == "residual":
             base = checkpoints.load_checkpoint(config.base)
             checkpoints.check_compatible(base.config, env)
             if base.config.get("residual"):
@@ -485,6 +502,7 @@ class Trainer:
                 "base": {
                     "path": str(cfg.base), "method": self.base_config["method"],
                     "steps": self.base_config["steps"], "song": self.base_config["song"],
+                    **({"kinematic": self.base_config["kinematic"]} if cfg.kinematic_base else {}),
                 },
             }
         return config
@@ -533,6 +551,12 @@ class Trainer:
                     f"{self.out} holds a run with {key}={before!r}, not {now!r}; "
                     "use another --out or the same settings to resume"
                 )
+        if self.config.kinematic_base and checkpoints.is_checkpoint(self.out):
+            saved_base = checkpoints.load_checkpoint(self.out).config["residual"]["base"]
+            try:
+                checkpoints.check_kinematic_base(saved_base)
+            except checkpoints.CheckpointError as error:
+                raise TrainError(f"{self.out}: cannot resume: {error}") from None
         tensors = load_file(str(state_dir / "learner.safetensors"))
         if sac_lib.is_legacy_state(tensors):
             # Saved before the layout-free format, in the layout it trained in (the sparse
@@ -785,7 +809,8 @@ def _run_identity(saved: dict, config: TrainConfig):
     for key in keys:
         before, now = saved.get(key, getattr(defaults, key)), getattr(config, key)
         if key == "base":
-            before, now = (str(Path(p).resolve()) if p else None for p in (before, now))
+            before, now = (str(p) if str(p) == KINEMATIC_BASE else str(Path(p).resolve()) if p else None
+                           for p in (before, now))
         yield key, before, now
 
 

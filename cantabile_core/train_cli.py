@@ -13,7 +13,8 @@ def add_commands(sub) -> None:
     p = sub.add_parser("train", help="train a policy (resumes DIR if it holds an unfinished run)")
     p.add_argument("--song", required=True)
     p.add_argument("--method", required=True, choices=train.METHODS)
-    p.add_argument("--base", type=Path, default=None, help="base checkpoint (for --method residual)")
+    p.add_argument("--base", type=str, default=None,
+                   help="for --method residual: a base checkpoint directory, or 'kinematic' (the score-driven pianist)")
     p.add_argument("--steps", type=int, default=None, help="environment steps (default: the protocol's)")
     p.add_argument("--protocol", choices=tuple(train.PROTOCOLS), default="cpu")
     p.add_argument("--intensity-randomization", action="store_true", help="draw c ~ U[0.5, 1.5] per episode")

@@ -25,8 +25,11 @@ from cantabile_core import kinematic, songs
 from cantabile_core.env import CantabileEnv, TaskConfig
 from cantabile_core.performance import atomic_write_bytes
 
-DRIVES = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0)
-LEADS = (1, 0)  # control steps the strike starts before the written onset
+# Drives below 1 sound softer on the probe but land a step late in real passages, where
+# the finger is still moving when the strike begins (nocturne's onset F1 0.338 with them
+# in the calibration, 0.400 without), so the grid starts at 1.
+DRIVES = (1.0, 1.5, 2.0, 3.0, 5.0)
+LEADS = (0, 1)  # control steps the strike starts before the written onset
 MEASURED_AT_S = 1.5  # s after the anchor note: the hand has settled over the key
 NOTE_S = 0.4  # s held
 
@@ -56,23 +59,31 @@ def rest_pitch(env: CantabileEnv, finger: int) -> int:
     return best + 21
 
 
-def measure(finger: int, pitch: int, lead: int, drive: float):
-    """(velocity, onset offset in steps) of one strike, or (0, None) if the key never sounded."""
-    env = CantabileEnv(probe_song(finger, pitch), TaskConfig(fingering="labels"))
-    observation = env.reset()
-    fixed = kinematic.StrikeCalibration([np.array([1.0])] * 10, [np.array([lead])] * 10, [np.array([drive])] * 10)
-    pianist = kinematic.KinematicPianist(env, calibration=fixed)
-    key = pitch - 21
-    stroke = [s for s in pianist.strokes if s.key == key][0]
-    while True:
-        result = env.step(pianist(observation))
-        observation = result.observation
-        if result.terminated or result.truncated:
-            break
-    for step, k, velocity, _ in env.task.performance.onsets:
-        if k == key and step >= stroke.onset - 3:
-            return velocity, step - stroke.onset
-    return 0, None
+class Probe:
+    """One finger's probe song, its environment and a pianist, reused for every strike."""
+
+    def __init__(self, finger: int, pitch: int):
+        self.env = CantabileEnv(probe_song(finger, pitch), TaskConfig(fingering="labels"))
+        self.env.reset()
+        self.pianist = kinematic.KinematicPianist(self.env)
+        self.key = pitch - 21
+        self.stroke = [s for s in self.pianist.strokes if s.key == self.key][0]
+
+    def measure(self, lead: int, drive: float):
+        """(velocity, onset offset in steps) of one strike, or (0, None) if the key never sounded."""
+        self.pianist.calibration = kinematic.StrikeCalibration(
+            [np.array([1.0])] * 10, [np.array([lead])] * 10, [np.array([drive])] * 10)
+        self.pianist.forget_strikes()
+        observation = self.env.reset()
+        while True:
+            result = self.env.step(self.pianist(observation))
+            observation = result.observation
+            if result.terminated or result.truncated:
+                break
+        for step, k, velocity, _ in self.env.task.performance.onsets:
+            if k == self.key and step >= self.stroke.onset - 3:
+                return velocity, step - self.stroke.onset
+        return 0, None
 
 
 def main(argv=None) -> int:
@@ -87,9 +98,10 @@ def main(argv=None) -> int:
     started = time.time()
     for finger in args.fingers:
         pitch = rest_pitch(env, finger)
+        probe = Probe(finger, pitch)
         for lead in LEADS:
             for drive in sorted(args.drives):
-                velocity, offset = measure(finger, pitch, lead, float(drive))
+                velocity, offset = probe.measure(lead, float(drive))
                 rows.append({"finger": finger, "pitch": pitch, "lead": lead, "drive": drive,
                              "velocity": int(velocity), "offset": offset})
                 print(f"finger {finger} pitch {pitch} lead {lead} drive {drive:.2f}: velocity {velocity:3d} "

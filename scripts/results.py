@@ -11,12 +11,13 @@ import platform
 import sys
 from pathlib import Path
 
-from cantabile_core import checkpoints, evaluation, songs, train
+from cantabile_core import checkpoints, evaluation, metrics, songs, train
 from cantabile_core import constants as C
 from cantabile_core.performance import atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parents[1]
-ORDER = ("robopianist", "e2e", "residual_rp", "residual_e2e", "e2e_ir", "e2e_ot")
+ORDER = ("robopianist", "e2e", "residual_rp", "residual_e2e", "e2e_ir", "e2e_ot", "residual_kinematic")
+KINEMATIC_SWEEP_SONGS = ("clair_de_lune", "nocturne")  # the issue's two songs: 11 rollouts each
 FINGERING_BIN = 10_000  # steps per bin of the discovered-fingering reward curve
 
 
@@ -31,9 +32,23 @@ def shipped():
     return out
 
 
+def kinematic_rows(song, baseline):
+    """The score-driven pianist, no training: with the song's labels and with them hidden."""
+    modes = ("labels", "ot") if song.has_fingering else ("ot",)
+    rows = [evaluation.evaluate_untrained(song, "kinematic", mode, taus=C.TAU_TABLE) for mode in modes]
+    for row in rows:
+        row.update(trained_on="no training", budget_steps=0, protocol=None, device=None, base_steps=None)
+        if baseline is not None:
+            row["relative"] = {k: None if row[k] is None or baseline[k] in (None, 0) else (row[k] - baseline[k]) / abs(baseline[k])
+                               for k in metrics.METRIC_KEYS}
+    return rows
+
+
 def collect():
     data = {"songs": {}, "machine": platform.machine(), "python": platform.python_version()}
-    for song_name, dirs in shipped().items():
+    checkpointed = shipped()
+    for song_name in sorted(set(checkpointed) | set(songs.BUNDLED)):
+        dirs = checkpointed.get(song_name, [])
         song = songs.load(song_name)
         rows = evaluation.evaluate(song, dirs, taus=C.TAU_TABLE)
         configs = [checkpoints.load_checkpoint(d).config for d in dirs]
@@ -45,9 +60,13 @@ def collect():
             row["trained_on"] = trained_on(config)
             # a residual's compute includes its frozen base's training
             row["base_steps"] = config["residual"]["base"].get("steps") if config.get("residual") else None
-        sweeps = [evaluation.intensity_sweep(song, d) for d, config in zip(dirs, configs) if config.get("intensity_randomization")]
+        sweeps = [evaluation.intensity_sweep(song, d) for d, config in zip(dirs, configs)
+                  if config.get("intensity_randomization") or evaluation.method_label(config) == "residual_kinematic"]
         for sweep in sweeps:
             sweep["checkpoint"] = str(Path(sweep["checkpoint"]).relative_to(ROOT))
+        rows += kinematic_rows(song, next((r for r in rows if r["method"] == "robopianist"), None))
+        if song_name in KINEMATIC_SWEEP_SONGS:
+            sweeps.append(evaluation.intensity_sweep(song, "kinematic"))
         data["songs"][song_name] = {"rows": rows, "sweeps": sweeps, "fingering": fingering_comparison(dirs, rows)}
     return data
 
@@ -98,6 +117,8 @@ def _f(v, d=3):
 
 def _steps(row) -> str:
     """Steps trained against the budget; for a residual, its base's steps plus its own."""
+    if row.get("checkpoint") is None:
+        return "no training"
     if row.get("base_steps") is None:
         return f"{row['train_steps']:,} / {row['budget_steps']:,}"
     budget = train.PROTOCOLS[row["protocol"]]
@@ -163,7 +184,8 @@ def render(data) -> str:
         for r in rows:
             lines.append(f"| {r['method']} | " + " | ".join(_f(r[f'velocity_f1@{t}']) for t in C.TAU_TABLE) + " |")
         for sweep in block["sweeps"]:
-            lines += ["", f"Intensity sweep of `{sweep['checkpoint']}` (achieved = mean realised / mean written velocity over matched onsets; slope {_f(sweep['slope'])}):", "",
+            name = "the kinematic pianist" if sweep["checkpoint"] == "kinematic" else f"`{sweep['checkpoint']}`"
+            lines += ["", f"Intensity sweep of {name} (achieved = mean realised / mean written velocity over matched onsets; slope {_f(sweep['slope'])}):", "",
                       "| commanded c | achieved | Vel F1 vs commanded | matched onsets |", "|---|---|---|---|"]
             for s in sweep["rows"]:
                 lines.append(f"| {s['commanded']:.1f} | {_f(s['achieved'])} | {_f(s['velocity_f1'])} | {s['matched_onsets']} |")
@@ -189,12 +211,30 @@ def render(data) -> str:
             for b in fing["curve"]:
                 lines.append(f"| {b['steps_from']:,}-{b['steps_to']:,} | {b['episodes']} | {b['mean_per_step']:.3f} |")
         lines.append("")
-    lines += ["## Where the small budget falls short", "", SHORTFALL, "",
+    lines += ["## What the studio plays by default", "", default_policy_note(data), "",
+              "## Where the small budget falls short", "", SHORTFALL, "",
               "<!-- results-json", json.dumps(data, sort_keys=True), "-->", ""]
     return "\n".join(lines)
 
 
 SHORTFALL = Path(__file__).with_name("results_notes.md").read_text().strip() if Path(__file__).with_name("results_notes.md").exists() else ""
+
+
+def default_policy_note(data) -> str:
+    """Which approach the studio defaults to, and the numbers behind it."""
+    pairs = []
+    for song, block in data["songs"].items():
+        kin = next((r for r in block["rows"] if r["method"] == "kinematic"), None)
+        trained = [r for r in block["rows"] if r.get("checkpoint") and not r["method"].startswith("residual_kinematic")]
+        if kin and trained:
+            best = max(trained, key=lambda r: r["note_f1"])
+            pairs.append(f"{song} {_f(kin['note_f1'])} against {_f(best['note_f1'])} ({best['method']})")
+    return (
+        "The studio (`studio.library.Library.default_policy`) plays a residual on the kinematic base where one "
+        "ships for the song (`residual_kinematic`), else the kinematic pianist: it plays every song, uploads "
+        "included, from the first second and with no checkpoint. Note F1 of the kinematic pianist against the "
+        "best shipped policy trained from scratch: " + ("; ".join(pairs) if pairs else "no song has both") + "."
+    )
 
 
 def main() -> None:

@@ -1,5 +1,7 @@
 """The score-driven pianist (kinematic.py) in the real MuJoCo simulation."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -117,3 +119,30 @@ def test_it_plays_a_two_hand_excerpt():
 # What the controller reaches on twinkle today (RESULTS.md has the full-song figures);
 # the issue's target is 0.8.
 MIN_TWINKLE_NOTE_F1 = 0.5
+
+
+def test_a_residual_on_the_kinematic_base_trains_and_refuses_a_changed_calibration(tmp_path, monkeypatch):
+    from cantabile_core import checkpoints, evaluation, train
+
+    out = tmp_path / "run"
+    config = train.TrainConfig(song="twinkle", method="residual", base="kinematic", out=out, steps=300,
+                               concurrent=False, eval_every=300, progress=False, compile="off")
+    config.sac.warmup_steps = 100
+    train.train(config)
+    ckpt = checkpoints.load_checkpoint(out)
+    base = ckpt.config["residual"]["base"]
+    assert base["method"] == "kinematic" and base["kinematic"] == kinematic.fingerprint()
+    assert evaluation.method_label(ckpt.config) == "residual_kinematic"
+    assert not any(name.startswith("base.") for name in ckpt.tensors)  # rebuilt from the song, not stored
+    result, _ = evaluation.checkpoint_rollout(songs.load("twinkle"), ckpt)
+    assert result.steps == 158
+    changed = tmp_path / "calibration.json"
+    data = json.loads(kinematic.CALIBRATION_PATH.read_text())
+    data["measurements"][0]["velocity"] += 1  # one strike measured one step louder
+    changed.write_text(json.dumps(data))
+    monkeypatch.setattr(kinematic, "CALIBRATION_PATH", changed)
+    with pytest.raises(evaluation.EvalError, match="calibration"):
+        evaluation.checkpoint_rollout(songs.load("twinkle"), ckpt)
+    with pytest.raises(train.TrainError, match="calibration"):
+        train.train(train.TrainConfig(song="twinkle", method="residual", base="kinematic", out=out, steps=600,
+                                      concurrent=False, progress=False, compile="off"))

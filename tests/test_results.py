@@ -28,7 +28,7 @@ def same(a, b):
 
 def test_every_shipped_checkpoint_is_in_results_and_loads():
     data = embedded()
-    listed = {row["checkpoint"] for block in data["songs"].values() for row in block["rows"]}
+    listed = {row["checkpoint"] for block in data["songs"].values() for row in block["rows"] if row["checkpoint"]}
     on_disk = {str(d.relative_to(ROOT)) for d in (ROOT / "checkpoints").glob("*/*") if checkpoints.is_checkpoint(d)}
     assert listed == on_disk
     for path in on_disk:
@@ -41,15 +41,23 @@ def test_eval_reproduces_results_exactly(song_name):
     block = embedded()["songs"][song_name]
     song = songs.load(song_name)
     for expected in block["rows"]:
-        row = evaluation.evaluate_one(song, ROOT / expected["checkpoint"], taus=C.TAU_TABLE)
+        if expected["checkpoint"] is None:  # the kinematic pianist: no checkpoint
+            row = evaluation.evaluate_untrained(song, expected["policy"], expected["fingering"], taus=C.TAU_TABLE)
+        else:
+            row = evaluation.evaluate_one(song, ROOT / expected["checkpoint"], taus=C.TAU_TABLE)
         for key in ("note_f1", "onset_f1", "velocity_mae", "velocity_f1", "mel_l2", "loudness_corr",
                     "executed_onsets", "matched_onsets", "steps", "train_steps"):
             assert same(row[key], expected[key]), (expected["checkpoint"], key, row[key], expected[key])
         for tau in C.TAU_TABLE:
             assert same(row[f"velocity_f1@{tau:g}"], expected[f"velocity_f1@{tau:g}"])
     for sweep in block["sweeps"]:
-        again = evaluation.intensity_sweep(song, ROOT / sweep["checkpoint"])
-        assert again["rows"] == sweep["rows"]
+        if sweep["checkpoint"] == "kinematic":  # three of its eleven levels, to keep the suite's time
+            levels = [r["commanded"] for r in sweep["rows"]][::5]
+            again = evaluation.intensity_sweep(song, "kinematic", levels)
+            assert again["rows"] == [r for r in sweep["rows"] if r["commanded"] in levels]
+        else:
+            again = evaluation.intensity_sweep(song, ROOT / sweep["checkpoint"])
+            assert again["rows"] == sweep["rows"]
 
 
 def results_script():
