@@ -26,7 +26,7 @@ def test_protocol_covers_every_shipped_method_and_commands_parse(tmp_path):
         args = parser.parse_args(cmd[cmd.index("train"):])
         assert args.protocol == "cpu" and args.seed == 0 and args.out == tmp_path / run.song / run.name
         if run.name.startswith("residual"):
-            assert args.method == "residual" and args.base == tmp_path / run.song / run.base / "base"
+            assert args.method == "residual" and Path(args.base) == tmp_path / run.song / run.base / "base"
         # the trainer accepts it (the budget comes from the protocol)
         config = train.TrainConfig(song=args.song, method=args.method, out=args.out, base=args.base,
                                    hide_fingering=args.hide_fingering,
