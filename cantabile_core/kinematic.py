@@ -410,18 +410,19 @@ class KinematicPianist:
     # Geometry.
 
     def _key_geometry(self, physics) -> None:
-        points, tops = [], []
+        points, tops, blacks = [], [], []
         for key in range(C.NUM_KEYS):
             geom = physics.bind(self.task.piano.keys[key].geom[0])
             centre, size = geom.xpos.copy(), geom.size
             black = size[0] < 0.06
+            blacks.append(black)
             centre[0] = (centre[0] + BLACK_PRESS_X) if black else WHITE_PRESS_X
             tops.append(centre[2] + size[2])
             centre[2] = centre[2] + size[2]
             points.append(centre)
         self.key_points = np.array(points)  # press point on each key's top surface
-        self.key_is_black = np.array([physics.bind(self.task.piano.keys[k].geom[0]).size[0] < 0.06 for k in range(C.NUM_KEYS)])
         self.key_tops = np.array(tops)
+        self.key_is_black = np.array(blacks)
 
     def _rest(self, physics) -> None:
         """Fingertip places on the hand, measured at the reset pose."""
