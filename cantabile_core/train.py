@@ -399,6 +399,19 @@ class Trainer:
         self.out = config.out
         self.out.mkdir(parents=True, exist_ok=True)
         self._lock = _exclusive_lock(self.out)
+        try:
+            self._build(config)
+        except BaseException:
+            self.release()
+            raise
+
+    def release(self) -> None:
+        """Gives up the run directory's lock (at the end of `run`, or when setting up fails)."""
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+
+    def _build(self, config: TrainConfig) -> None:
         self.song = load_song(config)
         self.eval_env = CantabileEnv(self.song, config.task_config(), seed=config.seed)
         env = self.eval_env
@@ -687,6 +700,7 @@ class Trainer:
                 signal.signal(sig, handler)
             if bar is not None:
                 bar.close()
+            self.release()
         return self.out
 
     def _progress(self, bar, n: int) -> None:
