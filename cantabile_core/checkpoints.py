@@ -85,19 +85,24 @@ def is_checkpoint(directory: Path) -> bool:
     return (Path(directory) / CONFIG).is_file() and (Path(directory) / WEIGHTS).is_file()
 
 
-def load_checkpoint(directory: Path) -> Checkpoint:
-    directory = Path(directory)
+def _check_files(directory: Path) -> None:
     if not directory.is_dir():
         raise CheckpointError(f"no checkpoint at {directory}: not a directory")
     for name in (CONFIG, WEIGHTS):
         if not (directory / name).is_file():
             raise CheckpointError(f"{directory} is not a checkpoint: {name} is missing")
+
+
+def read_config(directory: Path) -> dict:
+    """A checkpoint's config, checked against its weights' header but without reading
+    the weights (what listing policies needs: a few kB, not megabytes)."""
+    directory = Path(directory)
+    _check_files(directory)
     try:
         config = json.loads((directory / CONFIG).read_text())
     except json.JSONDecodeError as error:
         raise CheckpointError(f"{directory / CONFIG} is not valid JSON: {error}") from None
     try:
-        tensors = load_file(str(directory / WEIGHTS))
         from safetensors import safe_open
 
         with safe_open(str(directory / WEIGHTS), "pt") as f:
@@ -108,6 +113,16 @@ def load_checkpoint(directory: Path) -> Checkpoint:
         raise CheckpointError(
             f"{directory}: config is at step {config.get('steps')} but weights at step {weight_steps}"
         )
+    return config
+
+
+def load_checkpoint(directory: Path) -> Checkpoint:
+    directory = Path(directory)
+    config = read_config(directory)
+    try:
+        tensors = load_file(str(directory / WEIGHTS))
+    except Exception as error:
+        raise CheckpointError(f"{directory / WEIGHTS} is not readable safetensors: {error}") from None
     return Checkpoint(directory, config, tensors)
 
 

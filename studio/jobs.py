@@ -22,15 +22,25 @@ from typing import Dict, List, Optional
 
 from cantabile_core import checkpoints
 from cantabile_core.performance import atomic_write_bytes
-from cantabile_core.train import METHODS, core_share
+from cantabile_core.train import METHODS, PROTOCOLS, core_share
 
 TERMINAL = ("done", "failed", "cancelled")
 JOB_ID = re.compile(r"\d{8}-\d{6}-[0-9a-f]{4}")  # what `submit` generates: the only names a request may reach
-MAX_STEPS = 11_000_000
+MAX_STEPS = max(max(budget.values()) for budget in PROTOCOLS.values())  # the paper protocol's budget
+MAX_SEED = 2**32 - 1  # what numpy's and torch's seeding accept everywhere
+MIN_STEPS = 1_000  # a short job warms up on a fifth of its steps (200 here), then updates on every step
 
 
 class JobError(ValueError):
-    pass
+    """A job request that is not valid (422)."""
+
+
+class UnknownJob(JobError):
+    """No job has this id (404)."""
+
+
+class JobConflict(JobError):
+    """The job is in a state that does not allow this (409)."""
 
 
 def _alive(pid: Optional[int]) -> bool:
@@ -75,7 +85,7 @@ class JobManager:
     def _path(self, job_id: str) -> Path:
         """A job's record; JobError for an id `submit` could not have made (so '..' never reaches a path)."""
         if not JOB_ID.fullmatch(job_id):
-            raise JobError(f"no job {job_id!r}")
+            raise UnknownJob(f"no job {job_id!r}")
         return self.dir / job_id / "job.json"
 
     def _write(self, job: Dict) -> None:
@@ -88,7 +98,7 @@ class JobManager:
         """Whether a job's checkpoint reached its budget (how an adopted job's end is judged)."""
         run = self.dir / job["id"] / "run"
         try:
-            return checkpoints.load_checkpoint(run).config["steps"] >= job["steps"]
+            return checkpoints.read_config(run)["steps"] >= job["steps"]
         except checkpoints.CheckpointError:
             return False
 
@@ -117,8 +127,11 @@ class JobManager:
         """Queues a job. `song` is the studio's name for it, `song_arg` what `cantabile train --song` gets."""
         if method not in METHODS:
             raise JobError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
-        if not isinstance(steps, int) or not 1 <= steps <= MAX_STEPS:
-            raise JobError(f"steps must be an integer in 1..{MAX_STEPS}, got {steps!r}")
+        if not isinstance(steps, int) or isinstance(steps, bool) or not MIN_STEPS <= steps <= MAX_STEPS:
+            raise JobError(f"steps must be an integer in {MIN_STEPS:,}..{MAX_STEPS:,} (the warm-up plus updates, "
+                           f"at most the paper protocol's budget), got {steps!r}")
+        if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= MAX_SEED:
+            raise JobError(f"seed must be an integer in 0..{MAX_SEED}, got {seed!r}")
         if method == "residual" and base is None:
             raise JobError("a residual job needs a base policy")
         if method != "residual" and base is not None:
@@ -143,7 +156,7 @@ class JobManager:
 
     def get(self, job_id: str) -> Dict:
         if not self._path(job_id).is_file():
-            raise JobError(f"no job {job_id!r}")
+            raise UnknownJob(f"no job {job_id!r}")
         job = self._summary(self._read(job_id))
         rows = checkpoints.read_metrics(self.dir / job_id / "run")
         job["curve"] = [
@@ -157,9 +170,9 @@ class JobManager:
         with self.lock:
             job = self._read(job_id) if self._path(job_id).is_file() else None
             if job is None:
-                raise JobError(f"no job {job_id!r}")
+                raise UnknownJob(f"no job {job_id!r}")
             if job["status"] in TERMINAL:
-                raise JobError(f"job {job_id} already {job['status']}")
+                raise JobConflict(f"job {job_id} already {job['status']}")
             proc = self._procs.pop(job_id, None)
             if proc is not None:
                 try:

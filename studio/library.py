@@ -5,11 +5,14 @@ path from a request reaches the filesystem. Uploaded files are stored under the
 studio's data directory with names the studio chooses.
 """
 
+import multiprocessing
+import os
 import re
+import shutil
 import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 from cantabile_core import checkpoints, songs
 
@@ -17,11 +20,74 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_DIR = REPO_ROOT / "checkpoints"
 UPLOAD_SUFFIXES = (".mid", ".musicxml", ".mxl")
 MAX_UPLOAD_BYTES = 2 * 2**20  # a long piano MIDI is ~100 kB; 2 MB leaves room and stops abuse
+MAX_UPLOAD_NOTES = 20_000  # the longest piano works have ~10k notes
+MAX_UPLOAD_SECONDS = 15 * 60.0
+PARSE_TIMEOUT_S = 60.0  # reading an upload runs in its own process, killed after this
+MAX_UPLOADS = 50  # kept uploads, oldest removed first (never the one playing)
+MAX_UPLOADS_BYTES = 50 * 2**20
 _SAFE = re.compile(r"[^A-Za-z0-9_-]+")
 
 
 class LibraryError(ValueError):
     """A request for a song or policy that does not exist or is not valid."""
+
+
+class UnknownName(LibraryError):
+    """A song or policy id that no listing holds (404)."""
+
+
+class TooLarge(LibraryError):
+    """An upload over a size, note or duration cap (413)."""
+
+
+def _inspect_upload(path: str, conn) -> None:
+    """In a child process: reads an upload and sends back its info, or why it is unusable."""
+    try:
+        if path.endswith(".mid"):  # count before building the song: a huge file is refused in seconds
+            import pretty_midi
+
+            midi = pretty_midi.PrettyMIDI(path)
+            notes = sum(len(i.notes) for i in midi.instruments)
+            if notes > MAX_UPLOAD_NOTES:
+                conn.send(("too large", f"it has {notes:,} notes; the limit is {MAX_UPLOAD_NOTES:,}"))
+                return
+        info = songs.load(path).info()
+        conn.send(("ok", info.to_dict()))
+    except Exception as error:  # SongError, or whatever a reader raised on a file it could not make sense of
+        message = str(error) if isinstance(error, songs.SongError) else f"it could not be read: {error}"
+        conn.send(("bad", message))
+
+
+def inspect_upload(path: Path, timeout_s: float = PARSE_TIMEOUT_S) -> dict:
+    """The info of an uploaded song, read off the server's process (its event loop and the
+    live performance keep running), within a time limit; LibraryError when unusable."""
+    ctx = multiprocessing.get_context("spawn")
+    receive, send = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=_inspect_upload, args=(str(path), send), daemon=True)
+    child.start()
+    send.close()
+    try:
+        if not receive.poll(timeout_s):
+            raise TooLarge(f"reading it took longer than {timeout_s:.0f} s; the limits are "
+                           f"{MAX_UPLOAD_NOTES:,} notes and {MAX_UPLOAD_SECONDS / 60:.0f} minutes")
+        try:
+            verdict, detail = receive.recv()
+        except EOFError:
+            raise LibraryError("it could not be read: the reader stopped without an answer") from None
+    finally:
+        if child.is_alive():
+            child.kill()
+        child.join()
+        receive.close()
+    if verdict == "too large":
+        raise TooLarge(detail)
+    if verdict == "bad":
+        raise LibraryError(detail)
+    if detail["notes"] > MAX_UPLOAD_NOTES:
+        raise TooLarge(f"it has {detail['notes']:,} notes; the limit is {MAX_UPLOAD_NOTES:,}")
+    if detail["duration_s"] > MAX_UPLOAD_SECONDS:
+        raise TooLarge(f"it lasts {detail['duration_s'] / 60:.1f} minutes; the limit is {MAX_UPLOAD_SECONDS / 60:.0f}")
+    return detail
 
 
 @dataclass(frozen=True)
@@ -48,7 +114,9 @@ class Library:
     def __init__(self, data_dir: Path, extra_checkpoint: Optional[Path] = None, shipped_dir: Path = SHIPPED_DIR):
         self.data_dir = Path(data_dir)
         self.uploads = self.data_dir / "uploads"
-        self.uploads.mkdir(parents=True, exist_ok=True)
+        self.incoming = self.uploads / ".incoming"  # uploads being read; never listed, emptied at start
+        shutil.rmtree(self.incoming, ignore_errors=True)
+        self.incoming.mkdir(parents=True, exist_ok=True)
         self.jobs_dir = self.data_dir / "jobs"
         self.shipped_dir = shipped_dir
         self.extra_checkpoint = extra_checkpoint
@@ -76,12 +144,15 @@ class Library:
             if path is not None:
                 song = songs.load(str(path))
                 return songs.Song(name, song.midi, f"uploaded {path.suffix[1:]} ({path.stem})")
-        raise LibraryError(f"unknown song {name!r}; known songs: {', '.join(self.song_names())}")
+        raise UnknownName(f"unknown song {name!r}; known songs: {', '.join(self.song_names())}")
 
-    def store_upload(self, filename: str, data: bytes) -> str:
-        """Validates and stores an uploaded MIDI or MusicXML file; returns its song name."""
+    def store_upload(self, filename: str, data: bytes, keep: Optional[str] = None) -> Tuple[str, dict]:
+        """Validates and stores an uploaded MIDI or MusicXML file; returns its song name and
+        info. The file is read in a child process and published (renamed into the uploads)
+        only once accepted; then the oldest uploads beyond the quota are removed, never
+        `keep` (the song playing)."""
         if len(data) > MAX_UPLOAD_BYTES:
-            raise LibraryError(f"file is {len(data)} bytes; the limit is {MAX_UPLOAD_BYTES} bytes")
+            raise TooLarge(f"the file is {len(data) / 2**20:.1f} MB; the limit is {MAX_UPLOAD_BYTES / 2**20:.0f} MB")
         if not data:
             raise LibraryError("the uploaded file is empty")
         suffix = Path(filename).suffix.lower()
@@ -95,15 +166,34 @@ class Library:
             raise LibraryError(f"{filename!r} is not a MIDI file (no 'MThd' header) or MusicXML score; "
                                "upload a .mid, .musicxml or .mxl file")
         stem = (_SAFE.sub("_", Path(filename).stem)[:40] or "upload") + "-" + uuid.uuid4().hex[:6]
-        path = self.uploads / f"{stem}{suffix}"
-        path.write_bytes(data)
+        incoming = self.incoming / f"{stem}{suffix}"
+        incoming.write_bytes(data)
         try:
-            songs.load(str(path))
-        except Exception as error:  # SongError, or whatever a reader raised on a file it could not make sense of
-            path.unlink()
-            message = str(error) if isinstance(error, songs.SongError) else f"{path.name} could not be read: {error}"
-            raise LibraryError(message.replace(str(path), filename).replace(path.name, filename)) from None
-        return f"upload:{stem}"
+            info = inspect_upload(incoming)
+        except LibraryError as error:
+            incoming.unlink(missing_ok=True)
+            message = str(error).replace(str(incoming), filename).replace(incoming.name, filename)
+            raise type(error)(f"{filename}: {message}" if not message.startswith(filename) else message) from None
+        except BaseException:
+            incoming.unlink(missing_ok=True)
+            raise
+        os.replace(incoming, self.uploads / f"{stem}{suffix}")
+        self._enforce_quota(keep)
+        return f"upload:{stem}", info
+
+    def _enforce_quota(self, keep: Optional[str]) -> None:
+        files = sorted((p for p in self.uploads.iterdir() if p.is_file() and p.suffix in UPLOAD_SUFFIXES),
+                       key=lambda p: p.stat().st_mtime)
+        kept = self._upload_path(keep[len("upload:") :]) if keep and keep.startswith("upload:") else None
+        total = sum(p.stat().st_size for p in files)
+        for path in list(files[:-1]):  # the newest (just accepted) always stays
+            if len(files) <= MAX_UPLOADS and total <= MAX_UPLOADS_BYTES:
+                break
+            if path == kept:
+                continue
+            total -= path.stat().st_size
+            path.unlink(missing_ok=True)
+            files.remove(path)
 
     # Policies.
 
@@ -141,7 +231,7 @@ class Library:
     @staticmethod
     def _config_song(path: Path) -> Optional[str]:
         try:
-            return checkpoints.load_checkpoint(path).config["song"]
+            return checkpoints.read_config(path)["song"]
         except checkpoints.CheckpointError:
             return None
 
@@ -150,7 +240,7 @@ class Library:
         if not checkpoints.is_checkpoint(path):
             return None
         try:
-            config = checkpoints.load_checkpoint(path).config
+            config = checkpoints.read_config(path)
         except checkpoints.CheckpointError:
             return None
         from cantabile_core.evaluation import method_label
@@ -163,7 +253,7 @@ class Library:
             if entry.id == policy_id:
                 return entry
         valid = ", ".join(e.id for e in self.policies(song_name))
-        raise LibraryError(f"unknown policy {policy_id!r} for {song_name}; valid: {valid}")
+        raise UnknownName(f"unknown policy {policy_id!r} for {song_name}; valid: {valid}")
 
     def default_policy(self, song_name: str) -> PolicyEntry:
         """A checkpoint given on the command line; else the shipped residual on the

@@ -2,7 +2,8 @@
 
 Geometry and body poses come from mjviser (MuJoCo -> viser); on top of it each key has a
 highlight box that shows while the key is down, coloured by how the realised velocity
-compares with the target: matched (within tau), too soft, too loud, or a wrong key.
+compares with the target: matched (within tau), too soft, too loud, early or late (the
+right key, off by a step or two), or a wrong key.
 """
 
 from typing import Dict, Optional
@@ -17,8 +18,11 @@ COLORS = {
     "matched": (40, 190, 90),
     "soft": (60, 120, 235),
     "loud": (235, 70, 50),
+    "early": (240, 170, 30),
+    "late": (240, 170, 30),
     "wrong": (160, 160, 160),
 }
+NEAR_STEPS = 2  # a key struck this many control steps from its written onset shows as early/late
 
 
 # From behind and above the player (the hands reach in from +x), the keyboard across the view.
@@ -35,9 +39,13 @@ def set_initial_camera(server: viser.ViserServer) -> None:
     server.initial_camera.fov = np.deg2rad(55.0)
 
 
-def classify(realised: Optional[int], target: Optional[int], tau: float = C.VELOCITY_F1_TOLERANCE) -> str:
-    """matched | soft | loud | wrong for one onset."""
+def classify(realised: Optional[int], target: Optional[int], tau: float = C.VELOCITY_F1_TOLERANCE,
+             offset: Optional[int] = None) -> str:
+    """matched | soft | loud for an onset on time; early | late for one `offset` steps from
+    its written onset (a miss for the metrics, but the right key); wrong otherwise."""
     if target is None or realised is None:
+        if offset:
+            return "early" if offset < 0 else "late"
         return "wrong"
     error = realised - target
     if abs(error) <= tau:

@@ -8,6 +8,7 @@ server streams the 3D scene on the next free port; the page embeds it. Binds to
 """
 
 import argparse
+import os
 import shutil
 import socket
 import sys
@@ -16,6 +17,8 @@ from pathlib import Path
 from typing import Optional
 
 from fastapi import FastAPI, File, HTTPException, Request, UploadFile
+from fastapi.concurrency import run_in_threadpool
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from pydantic import BaseModel
 
@@ -23,8 +26,9 @@ from cantabile_core import audio, checkpoints, performance as perf_io, songs
 from cantabile_core.cli import positive_int
 from cantabile_core.train import METHODS
 
-from studio.jobs import JobError, JobManager
-from studio.library import MAX_UPLOAD_BYTES, Library, LibraryError
+from studio.guard import Guard, allowed_hosts
+from studio.jobs import JobConflict, JobError, JobManager, UnknownJob
+from studio.library import KINEMATIC, MAX_UPLOAD_BYTES, Library, LibraryError, TooLarge, UnknownName
 from studio.scene import set_initial_camera
 from studio.session import SPEEDS, LiveSession
 
@@ -39,10 +43,15 @@ class Studio:
     """The studio's state: one live session (shared by every tab), the library, the jobs."""
 
     def __init__(self, song: str, data_dir: Path, checkpoint: Optional[Path] = None, viser_port: Optional[int] = None,
-                 host: str = "127.0.0.1", max_jobs: int = 1, policy_id: Optional[str] = None):
+                 host: str = "127.0.0.1", max_jobs: int = 1, policy_id: Optional[str] = None, autoplay: bool = False):
+        """With `autoplay` off (the command's way) the performance waits at step 0 until a
+        page presses Play (the page does so once its 3D view has loaded)."""
         import viser
 
+        self.host = host
+        self.autoplay = autoplay
         self.library = Library(data_dir, checkpoint)
+        shutil.rmtree(self.library.data_dir / "renders", ignore_errors=True)  # caches; a killed render left half of one
         self.jobs = JobManager(self.library.jobs_dir, max_jobs)
         self.viser = viser.ViserServer(host=host, port=viser_port or free_port(host), verbose=False)
         self.viser.gui.configure_theme(show_logo=False, show_share_button=False)
@@ -62,7 +71,8 @@ class Studio:
             if self.session is not None:
                 self.session.close()
             self.viser.scene.reset()
-            self.session = LiveSession(song, policy, self.viser, intensity, speed)
+            self.session = LiveSession(song, policy, self.viser, intensity, speed, playing=self.autoplay)
+            self.autoplay = True  # a song or policy chosen from the page plays at once
 
     def switch(self, song_name: Optional[str] = None, policy_id: Optional[str] = None) -> None:
         """Validates first, so a bad request leaves the running performance untouched."""
@@ -75,7 +85,7 @@ class Studio:
         if policy.path is not None:  # the task the policy trained in must exist on this song
             from cantabile_core.env import CantabileEnv
 
-            config = checkpoints.load_checkpoint(policy.path).config
+            config = checkpoints.read_config(policy.path)
             try:
                 env = CantabileEnv(song, checkpoints.task_config(config))
             except ValueError as error:
@@ -98,10 +108,14 @@ class Studio:
             files = s.performance_files()
             number = self.renders.get("number", 0) + 1
             directory = self.library.data_dir / "renders" / str(number)
-            perf_io.write_midi(files["performance_midi"], directory / "performance.mid")
-            perf_io.write_midi(files["reference_midi"], directory / "reference.mid")
-            audio.write_wav(audio.render(files["performance_midi"]), directory / "performance.wav")
-            audio.write_wav(audio.render(files["reference_midi"]), directory / "reference.wav")
+            partial = directory.with_name(f".{number}.partial")  # published whole, by one rename
+            shutil.rmtree(partial, ignore_errors=True)
+            perf_io.write_midi(files["performance_midi"], partial / "performance.mid")
+            perf_io.write_midi(files["reference_midi"], partial / "reference.mid")
+            audio.write_wav(audio.render(files["performance_midi"]), partial / "performance.wav")
+            audio.write_wav(audio.render(files["reference_midi"]), partial / "reference.wav")
+            shutil.rmtree(directory, ignore_errors=True)
+            os.replace(partial, directory)
             old = self.library.data_dir / "renders" / str(number - 2)
             if old.is_dir():
                 shutil.rmtree(old, ignore_errors=True)
@@ -144,22 +158,43 @@ class SelectBody(BaseModel):
 
 
 class JobBody(BaseModel):
+    song: str  # the studio's name of the song to train (sent, not taken from what plays now)
     method: str
     steps: int
     seed: int = 0
     intensity_randomization: bool = False
-    base: Optional[str] = None  # a policy id of the current song
+    base: Optional[str] = None  # a policy id of that song
 
 
-def create_app(studio: Studio) -> FastAPI:
+# Status codes by exception type (most specific first); anything else in these families is 400.
+STATUS = ((UnknownName, 404), (UnknownJob, 404), (TooLarge, 413), (JobConflict, 409), (JobError, 422),
+          (checkpoints.CheckpointError, 400), (songs.SongError, 400), (LibraryError, 400), (ValueError, 422))
+
+
+def status_of(error: Exception) -> int:
+    return next(code for kind, code in STATUS if isinstance(error, kind))
+
+
+def create_app(studio: Studio, port: int = 8080, allow_hosts=()) -> FastAPI:
+    """The page and its API. Only Host headers naming this studio are served, and changes
+    only from its own page (studio/guard.py); every error is `{"error": "..."}`."""
     app = FastAPI(title="Cantabile Studio")
+    app.add_middleware(Guard, hosts=allowed_hosts(studio.host, port, allow_hosts))
 
-    def bad(error: Exception, code: int = 400):
-        raise HTTPException(status_code=code, detail=str(error))
+    def bad(error, code: Optional[int] = None):
+        raise HTTPException(status_code=code or status_of(error), detail=str(error))
 
     @app.exception_handler(HTTPException)
     async def _http_error(request: Request, exc: HTTPException):
         return JSONResponse({"error": exc.detail}, status_code=exc.status_code)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError):
+        problems = []
+        for e in exc.errors():
+            where = ".".join(str(part) for part in e.get("loc", ()) if part != "body") or "body"
+            problems.append(f"{where}: {e.get('msg', 'invalid')}")
+        return JSONResponse({"error": "; ".join(problems)}, status_code=422)
 
     @app.get("/")
     def index():
@@ -199,16 +234,18 @@ def create_app(studio: Studio) -> FastAPI:
     def control(body: ControlBody):
         s = studio.session
         if body.action == "play":
-            s.set_playing(True)
+            if s.finished:  # Play on a finished song plays it again
+                s.restart()
+            else:
+                s.set_playing(True)
         elif body.action == "pause":
             s.set_playing(False)
         elif body.action == "restart":
             s.restart()
         elif body.action == "speed":
-            try:
-                s.set_speed(float(body.speed))
-            except (TypeError, ValueError) as error:
-                bad(f"speed must be one of {SPEEDS}: {error}", 422)
+            if body.speed not in SPEEDS:  # the unpaced mode is for benchmarks, not the page
+                bad(f"speed must be one of {', '.join(map(str, SPEEDS))}, got {body.speed}", 422)
+            s.set_speed(float(body.speed))
         else:
             bad(f"unknown action {body.action!r}; valid: play, pause, restart, speed", 422)
         return s.state()
@@ -218,7 +255,7 @@ def create_app(studio: Studio) -> FastAPI:
         try:
             studio.switch(body.song, body.policy)
         except (LibraryError, checkpoints.CheckpointError, songs.SongError) as error:
-            bad(error, 404 if isinstance(error, LibraryError) else 400)
+            bad(error)
         return studio.session.state()
 
     @app.post("/api/render")
@@ -249,11 +286,12 @@ def create_app(studio: Studio) -> FastAPI:
     @app.post("/api/upload")
     async def upload(file: UploadFile = File(...)):
         data = await file.read(MAX_UPLOAD_BYTES + 1)
-        try:
-            name = studio.library.store_upload(file.filename or "upload.mid", data)
+        try:  # read in a child process, waited for off the event loop
+            name, info = await run_in_threadpool(studio.library.store_upload, file.filename or "upload.mid", data,
+                                                 studio.session.song.name)
         except LibraryError as error:
-            bad(error, 413 if "limit" in str(error) else 400)
-        return {"song": name, "info": studio.library.load_song(name).info().to_dict()}
+            bad(error)
+        return {"song": name, "info": info}
 
     @app.get("/api/jobs")
     def jobs():
@@ -264,26 +302,31 @@ def create_app(studio: Studio) -> FastAPI:
         try:
             return studio.jobs.get(job_id)
         except JobError as error:
-            bad(error, 404)
+            bad(error)
 
     @app.post("/api/jobs")
     def submit(body: JobBody):
-        song = studio.session.song.name
+        song = body.song
         try:
-            base = studio.library.policy(song, body.base).path if body.base else None
-            if body.base and base is None:
-                raise JobError("the base must be a trained policy")
+            if song not in studio.library.song_names():
+                raise UnknownName(f"unknown song {song!r}; known songs: {', '.join(studio.library.song_names())}")
+            base = None
+            if body.base:
+                entry = studio.library.policy(song, body.base)
+                base = "kinematic" if entry.id == KINEMATIC.id else entry.path
+                if base is None:
+                    raise JobError(f"{entry.label} cannot be a base: choose the kinematic pianist or a trained policy")
             return studio.jobs.submit(song, body.method, body.steps, body.seed, body.intensity_randomization, base,
                                       body.base, song_arg=studio.library.train_argument(song))
         except (JobError, LibraryError) as error:
-            bad(error, 422)
+            bad(error)
 
     @app.post("/api/jobs/{job_id}/cancel")
     def cancel(job_id: str):
         try:
             return studio.jobs.cancel(job_id)
         except JobError as error:
-            bad(error, 409 if "already" in str(error) else 404)
+            bad(error)
 
     return app
 
@@ -292,7 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cantabile-studio", description="Watch, hear and steer a robot piano performance.")
     p.add_argument("--song", default="clair_de_lune", help="a bundled song name (see `cantabile songs`)")
     p.add_argument("--checkpoint", type=Path, default=None, help="a checkpoint directory to play")
-    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                   help="also answer requests whose Host is NAME (when serving the studio under that name on purpose)")
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--viser-port", type=int, default=None, help="port of the 3D scene (default: a free one)")
     p.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, help="uploads and training jobs")
@@ -331,7 +376,7 @@ def main(argv=None) -> int:
         print(f"cantabile-studio: error: cannot listen on {args.host}:{args.port}: {error}", file=sys.stderr)
         return 2
     sock.listen(128)
-    server = uvicorn.Server(uvicorn.Config(create_app(studio), log_level="warning"))
+    server = uvicorn.Server(uvicorn.Config(create_app(studio, args.port, args.allow_host), log_level="warning"))
     print(f"Cantabile Studio: open http://{args.host}:{args.port}/", flush=True)
     try:
         server.run(sockets=[sock])

@@ -20,7 +20,7 @@ from cantabile_core import constants as C
 from cantabile_core.rewards import command_velocity
 
 from studio.library import KINEMATIC, NO_POLICY, PolicyEntry
-from studio.scene import PianoScene, classify
+from studio.scene import NEAR_STEPS, PianoScene, classify
 
 SPEEDS = (0.25, 0.5, 1.0, 1.5, 2.0, 4.0)
 MAX_SPEED = 0.0  # 0 = as fast as the machine allows (benchmarks)
@@ -46,7 +46,8 @@ class Timing:
 
 
 class LiveSession:
-    def __init__(self, song, policy: PolicyEntry, viser_server, intensity: float = 1.0, speed: float = 1.0):
+    def __init__(self, song, policy: PolicyEntry, viser_server, intensity: float = 1.0, speed: float = 1.0,
+                 playing: bool = True):
         self.song = song
         self.policy_entry = policy
         source = policy.path if policy.path is not None else ("kinematic" if policy.id == KINEMATIC.id else "zero")
@@ -55,7 +56,8 @@ class LiveSession:
         self.env.reset(seed=0)  # dm_control builds the final Physics on the first reset
         self.scene = PianoScene(viser_server, self.env.physics, self.env.task.piano) if viser_server is not None else None
         self.speed = speed
-        self.playing = True
+        self.playing = playing
+        self.waiting = not playing  # at step 0 until the first Play: no one has seen it start
         self.finished = False
         self.error: Optional[str] = None  # why the loop stopped, when a step raised
         self.generation = 0  # bumps on restart, so the page can drop stale marks
@@ -87,9 +89,11 @@ class LiveSession:
 
     def restart(self) -> None:
         self._reset_state()
-        self.playing = True
+        self.set_playing(True)
 
     def set_playing(self, playing: bool) -> None:
+        if playing:
+            self.waiting = False
         self.playing = playing
 
     def set_speed(self, speed: float) -> None:
@@ -176,7 +180,7 @@ class LiveSession:
             pressed, targets = self.env.task.step_events
             for key, velocity in pressed.items():
                 target = targets.get(key)
-                kind = classify(velocity, target)
+                kind = classify(velocity, target, offset=None if target is not None else self._offset(t, key))
                 self.onsets.append(Onset(t, key, velocity, target, kind))
                 if self.scene is not None:
                     self.scene.light(key, kind)
@@ -187,6 +191,16 @@ class LiveSession:
             self.timing.steps += 1
             self.finished = result.terminated or result.truncated
             return self.finished
+
+    def _offset(self, t: int, key: int) -> Optional[int]:
+        """Steps from the nearest written onset of `key` within NEAR_STEPS of step t (None if none)."""
+        onsets = self.env.task.targets.onset_velocity
+        for distance in range(1, NEAR_STEPS + 1):
+            for offset in (distance, -distance):  # late first: a late strike is the common miss
+                u = t - offset
+                if 0 <= u < onsets.shape[0] and onsets[u, key]:
+                    return offset
+        return None
 
     # What the page shows.
 
@@ -229,6 +243,7 @@ class LiveSession:
             "song": self.song.name, "policy": self.policy_entry.id, "policy_label": self.policy_entry.label,
             "has_policy": self.policy_entry.id != NO_POLICY.id, "step": self.step,
             "steps": self.env.steps_per_episode, "playing": self.playing, "finished": self.finished,
+            "waiting": self.waiting,
             "error": self.error,
             "speed": self.speed, "intensity": self.intensity, "generation": self.generation,
             "dt": C.CONTROL_TIMESTEP,

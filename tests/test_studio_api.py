@@ -26,9 +26,13 @@ def studio(tmp_path_factory):
     s.close()
 
 
+PORT = 8080
+BASE = f"http://127.0.0.1:{PORT}"  # a Host the studio serves (studio/guard.py)
+
+
 @pytest.fixture(scope="module")
 def client(studio):
-    return TestClient(create_app(studio))
+    return TestClient(create_app(studio, PORT), base_url=BASE)
 
 
 def midi_bytes(notes=((60, 0.0, 0.5),)) -> bytes:
@@ -43,7 +47,11 @@ def midi_bytes(notes=((60, 0.0, 0.5),)) -> bytes:
 
 
 def test_state_and_roll(client):
+    time.sleep(1.0)
     state = client.get("/api/state").json()
+    # Nobody has pressed Play yet: the performance waits at its first step for a viewer.
+    assert state["waiting"] and state["step"] == 0 and not state["playing"]
+    assert client.post("/api/control", json={"action": "play"}).json()["waiting"] is False
     assert state["song"] == "twinkle" and state["steps"] == 158
     # No checkpoint ships for twinkle: the score-driven pianist plays it, with no training.
     assert state["policy"] == "kinematic" and state["has_policy"]
@@ -53,7 +61,7 @@ def test_state_and_roll(client):
 
 def test_an_upload_plays_with_the_kinematic_pianist(tmp_path):
     own = Studio("twinkle", tmp_path)  # its own uploads folder, so the upload counts elsewhere hold
-    client = TestClient(create_app(own))
+    client = TestClient(create_app(own, PORT), base_url=BASE)
     r = client.post("/api/upload", files={"file": ("scale.mid", midi_bytes([(60 + i, 0.4 * i, 0.4 * i + 0.3) for i in range(5)]), "audio/midi")})
     assert r.status_code == 200, r.text
     try:
@@ -92,15 +100,17 @@ def test_intensity_is_applied_at_the_next_control_step(client, studio):
 
 def test_control_validation(client):
     assert client.post("/api/control", json={"action": "dance"}).status_code == 422
-    r = client.post("/api/control", json={"action": "speed", "speed": 7})
-    assert r.status_code == 422 and "speed must be one of" in r.json()["error"]
+    for speed in (7, 0, -1, None):  # 0 (unpaced) is for benchmarks, not the page
+        r = client.post("/api/control", json={"action": "speed", "speed": speed})
+        assert r.status_code == 422 and "speed must be one of 0.25, 0.5, 1.0, 1.5, 2.0, 4.0" in r.json()["error"]
     assert client.post("/api/control", json={"action": "speed", "speed": 2.0}).json()["speed"] == 2.0
     client.post("/api/control", json={"action": "speed", "speed": 1.0})
 
 
 def test_uploads_are_checked(client, studio):
-    r = client.post("/api/upload", files={"file": ("big.mid", b"MThd" + b"\0" * (3 * 2**20), "audio/midi")})
-    assert r.status_code == 413 and "limit" in r.json()["error"]
+    r = client.post("/api/upload", files={"file": ("big.mid", b"MThd" + b"\0" * (5 * 2**20), "audio/midi")})
+    assert r.status_code == 413 and "the limit is 2 MB" in r.json()["error"]
+    assert "5.0 MB" in r.json()["error"] or "2.0 MB" in r.json()["error"]  # the size it read, not a made-up one
     r = client.post("/api/upload", files={"file": ("notes.txt", b"hello", "text/plain")})
     assert r.status_code == 400 and "not a MIDI file" in r.json()["error"]
     r = client.post("/api/upload", files={"file": ("empty.mid", b"", "audio/midi")})
@@ -142,12 +152,28 @@ def test_rendered_audio_is_seekable(client):
 
 
 def test_job_input_is_validated(client):
-    assert client.post("/api/jobs", json={"method": "ppo", "steps": 10}).status_code == 422
-    assert client.post("/api/jobs", json={"method": "e2e", "steps": 0}).status_code == 422
-    r = client.post("/api/jobs", json={"method": "residual", "steps": 10})
+    def job(**body):
+        r = client.post("/api/jobs", json={"song": "twinkle", "method": "e2e", "steps": 2000, **body})
+        assert set(r.json()) == {"error"}, r.json()  # one error shape, whatever the layer that refused
+        return r
+
+    assert job(method="ppo").status_code == 422
+    for steps in (0, 1, 2, 5, 999, 11_000_001):
+        r = job(steps=steps)
+        assert r.status_code == 422 and "1,000..11,000,000" in r.json()["error"], steps
+    for seed in (-1, 2**32, 2**63, 2**64, 10**30):
+        r = job(seed=seed)
+        assert r.status_code == 422 and "seed" in r.json()["error"], seed
+    r = job(steps="many")
+    assert r.status_code == 422 and "steps" in r.json()["error"]
+    r = job(method="residual")
     assert r.status_code == 422 and "base" in r.json()["error"]
-    r = client.post("/api/jobs", json={"method": "residual", "steps": 10, "base": "none"})
-    assert r.status_code == 422
+    r = job(method="residual", base="none")
+    assert r.status_code == 422 and "cannot be a base" in r.json()["error"]
+    r = job(song="moonlight")
+    assert r.status_code == 404 and "unknown song" in r.json()["error"]
+    r = client.post("/api/jobs", json={"method": "e2e", "steps": 2000})
+    assert r.status_code == 422 and "song" in r.json()["error"]  # the form always names the song it trains
     for job_id in ("does-not-exist", "%2e%2e", "%2E%2E", "20261215-000000-abcd"):
         assert client.get(f"/api/jobs/{job_id}").status_code == 404, job_id
         assert client.post(f"/api/jobs/{job_id}/cancel").status_code == 404, job_id
@@ -172,7 +198,7 @@ def test_job_ids_never_reach_a_path_they_could_not_name(tmp_path):
 def test_a_killed_or_stopped_job_shows_as_failed_and_survives_a_restart(tmp_path):
     jobs = JobManager(tmp_path / "jobs", max_running=1, poll_s=0.2)
     first = jobs.submit("twinkle", "e2e", 100_000, song_arg="twinkle")
-    second = jobs.submit("twinkle", "e2e", 50, song_arg="twinkle")
+    second = jobs.submit("twinkle", "e2e", 1000, song_arg="twinkle")
     assert jobs.get(first["id"])["status"] == "running" and jobs.get(second["id"])["status"] == "queued"
     pid = jobs.get(first["id"])["pid"]
     time.sleep(8)  # let the trainer start and write to its log
@@ -243,3 +269,44 @@ def test_a_jobs_learner_leaves_the_live_performance_a_core(tmp_path, monkeypatch
             assert cmd[cmd.index("--threads") + 1] == str(threads)
         finally:
             jobs.close()
+
+
+def test_foreign_hosts_and_cross_site_changes_are_refused(studio):
+    """DNS rebinding (a foreign Host) and cross-site writes (a foreign Origin or Referer,
+    multipart and body-less POSTs included) are refused; the studio's own page and
+    non-browser clients (no Origin) pass."""
+    client = TestClient(create_app(studio, PORT), base_url=BASE)
+    for host in ("evil.example.com", f"evil.example.com:{PORT}", "127.0.0.1:9999", f"localhost.evil.com:{PORT}", ""):
+        r = client.get("/api/state", headers={"Host": host})
+        assert r.status_code == 400 and "is not served here" in r.json()["error"], host
+    upload = {"file": ("x.mid", midi_bytes(), "audio/midi")}
+    for headers in ({"Origin": "http://evil.example.com"}, {"Origin": "null"}, {"Origin": "http://127.0.0.1:9999"},
+                    {"Referer": "http://evil.example.com/attack.html"}, {"Sec-Fetch-Site": "cross-site"}):
+        assert client.post("/api/control", json={"action": "pause"}, headers=headers).status_code == 403, headers
+        assert client.post("/api/render", headers=headers).status_code == 403, headers
+        r = client.post("/api/upload", files=upload, headers=headers)
+        assert r.status_code == 403 and "only from its own page" in r.json()["error"], headers
+        assert client.post("/api/jobs/20261215-000000-abcd/cancel", headers=headers).status_code == 403
+    assert not any(p.suffix == ".mid" for p in studio.library.uploads.iterdir() if p.name.startswith("x-"))
+    for headers in ({"Origin": BASE}, {"Origin": f"http://localhost:{PORT}"}, {"Referer": BASE + "/"}, {},
+                    {"Sec-Fetch-Site": "same-origin", "Origin": BASE}):
+        assert client.post("/api/control", json={"action": "play"}, headers=headers).status_code == 200, headers
+    named = TestClient(create_app(studio, PORT, ["studio.lan"]), base_url=f"http://studio.lan:{PORT}")
+    assert named.get("/api/state").status_code == 200  # --allow-host studio.lan
+
+
+def test_uploads_are_capped_and_kept_under_a_quota(tmp_path, monkeypatch):
+    from studio import library as library_module
+
+    lib = library_module.Library(tmp_path)
+    dense = midi_bytes([(40 + i % 40, 0.01 * i, 0.01 * i + 0.05) for i in range(20_001)])
+    with pytest.raises(library_module.TooLarge, match="20,001 notes; the limit is 20,000"):
+        lib.store_upload("dense.mid", dense)
+    assert not list(lib.uploads.glob("*.mid")) and not list(lib.incoming.iterdir())  # nothing half-stored
+    monkeypatch.setattr(library_module, "MAX_UPLOADS", 2)
+    names = [lib.store_upload(f"song{i}.mid", midi_bytes([(60 + i, 0.0, 0.5)]))[0] for i in range(2)]
+    time.sleep(0.05)
+    third, info = lib.store_upload("song2.mid", midi_bytes([(64, 0.0, 0.5)]), keep=names[0])
+    assert info["notes"] == 1
+    # over the quota: the oldest that is not playing goes
+    assert set(lib.song_names()) - set(library_module.songs.BUNDLED) == {names[0], third}

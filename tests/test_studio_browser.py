@@ -296,6 +296,73 @@ def scene_pixels(frame):
 # --- Tests ---------------------------------------------------------------------------
 
 
+def test_the_performance_waits_for_its_first_viewer(browser, studio):
+    """Opened late, the page still sees the song from step 0: the studio waits for a page,
+    and the page presses Play once its 3D view has loaded."""
+    time.sleep(3)
+    state = studio.api("/api/state")
+    assert state["step"] == 0 and state["waiting"] and not state["playing"], state
+    late = open_page(browser, studio)
+    try:
+        assert late.evaluate("view.firstStep") == 0
+        wait_until(lambda: studio.api("/api/state")["step"] > 0, 90, what="the page to start the performance")
+        assert not studio.api("/api/state")["waiting"]
+    finally:
+        late.close()
+
+
+def test_a_page_on_another_origin_cannot_change_the_studio(browser, studio):
+    """A page served from another local port (what a malicious site reached through the
+    user's browser amounts to) tries a cross-site upload, a job start and a cancel; all are
+    refused, and nothing is stored or started."""
+    import http.server
+
+    attack = f"""<!doctype html><html><body><script>
+    window.results = {{}};
+    async function run() {{
+      const form = new FormData();
+      form.append("file", new Blob([new Uint8Array([77,84,104,100,0,0,0,6,0,1,0,1,1,224,77,84,114,107,0,0,0,4,0,255,47,0])]), "x.mid");
+      for (const [name, init] of [
+        ["upload", {{ method: "POST", mode: "no-cors", body: form }}],
+        ["job", {{ method: "POST", mode: "no-cors", headers: {{ "Content-Type": "text/plain" }},
+                 body: JSON.stringify({{ song: "{SONG}", method: "e2e", steps: 2000 }}) }}],
+        ["render", {{ method: "POST", mode: "no-cors" }}],
+      ]) {{
+        const path = {{ upload: "/api/upload", job: "/api/jobs", render: "/api/render" }}[name];
+        try {{ await fetch("{studio.url}" + path, init); window.results[name] = "sent"; }}
+        catch (e) {{ window.results[name] = String(e); }}
+      }}
+      window.done = true;
+    }}
+    run();
+    </script></body></html>""".encode()
+
+    class Attacker(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.end_headers()
+            self.wfile.write(attack)
+
+        def log_message(self, *args):
+            pass
+
+    server = http.server.HTTPServer(("127.0.0.1", 0), Attacker)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    before_songs = set(studio.api("/api/state")["songs"])
+    before_jobs = {j["id"] for j in studio.api("/api/jobs")["jobs"]}
+    evil = browser.new_page()
+    try:
+        evil.goto(f"http://127.0.0.1:{server.server_address[1]}/")
+        evil.wait_for_function("window.done === true", timeout=60_000)
+        time.sleep(1)
+        assert set(studio.api("/api/state")["songs"]) == before_songs
+        assert {j["id"] for j in studio.api("/api/jobs")["jobs"]} == before_jobs
+    finally:
+        evil.close()
+        server.shutdown()
+
+
 def test_page_loads_and_scene_draws(page, studio, artifacts_dir):
     assert page.title() == "Cantabile Studio"
     assert "Cantabile" in page.inner_text("h1")
@@ -427,7 +494,7 @@ def test_velocity_response_to_intensity(page, studio, artifacts_dir):
             generation = restart(page, studio)
             wait_until(lambda: page.evaluate(f"view.state.generation === {generation} && view.state.finished"), 300,
                        interval=0.5, what=f"the song to finish at c={c}")
-            assert "(finished)" in page.inner_text("#progress")
+            assert "(finished" in page.inner_text("#progress")
             roll = studio.api("/api/roll")
             assert roll["generation"] == generation and roll["step"] == roll["steps"]
             onsets = roll["onsets"]

@@ -4,7 +4,8 @@
 "use strict";
 
 const $ = (id) => document.getElementById(id);
-const COLORS = { matched: "rgb(40,190,90)", soft: "rgb(60,120,235)", loud: "rgb(235,70,50)", wrong: "rgb(160,160,160)" };
+const COLORS = { matched: "rgb(40,190,90)", soft: "rgb(60,120,235)", loud: "rgb(235,70,50)", early: "rgb(240,170,30)",
+                 late: "rgb(240,170,30)", wrong: "rgb(160,160,160)" };
 const view = { state: null, notes: [], onsets: [], generation: -1, step: 0, steps: 1, hover: null, intensityDragging: false };
 
 async function api(path, options = {}) {
@@ -51,17 +52,22 @@ async function refreshState() {
   const first = view.state === null;
   view.state = s;
   if (first) {
+    view.firstStep = s.step;
+    // The performance waits at step 0 for a viewer: Play once the 3D view has had a moment
+    // to receive the scene, so the first visit sees the song from its first note.
+    $("viewer").onload = () => setTimeout(() => { if (view.state.waiting) control("play"); }, 1500);
     $("viewer").src = `${location.protocol}//${location.hostname}:${s.viser_port}/`;
     fillSelect($("job-method"), s.methods.map((m) => ({ value: m, label: m })), "e2e");
   }
   fillSelect($("song"), s.songs.map((n) => ({ value: n, label: n })), s.song);
   fillSelect($("policy"), s.policies.map((p) => ({ value: p.id, label: p.label })), s.policy);
   fillSelect($("job-base"), [{ value: "", label: "(none)" }].concat(
-    s.policies.filter((p) => p.source !== "none" && p.source !== "built in" && !p.method.startsWith("residual")).map((p) => ({ value: p.id, label: p.label }))));
+    s.policies.filter((p) => p.source !== "none" && !p.method.startsWith("residual")).map((p) => ({ value: p.id, label: p.label }))));
+  $("job-song").textContent = s.song;
   fillSelect($("speed"), s.speeds.map((v) => ({ value: String(v), label: `${v}×` })), String(s.speed));
   $("no-policy").hidden = s.has_policy;
   $("progress").textContent = s.error ? `step ${s.step} / ${s.steps}: ${s.error}`
-    : `step ${s.step} / ${s.steps}${s.finished ? " (finished)" : s.playing ? "" : " (paused)"}`;
+    : `step ${s.step} / ${s.steps}${s.finished ? " (finished: Play plays it again)" : s.waiting ? " (waiting for the 3D view)" : s.playing ? "" : " (paused)"}`;
   // A poll sent before the last intensity change was acknowledged carries the old c.
   if (!view.intensityDragging && asked > (view.intensitySentAt || 0)) {
     $("intensity").value = s.intensity;
@@ -377,7 +383,7 @@ function wire() {
   $("job-form").onsubmit = async (e) => {
     e.preventDefault();
     const body = {
-      method: $("job-method").value, steps: Number($("job-steps").value), seed: Number($("job-seed").value),
+      song: view.state.song, method: $("job-method").value, steps: Number($("job-steps").value), seed: Number($("job-seed").value),
       intensity_randomization: $("job-ir").checked, base: $("job-base").value || null,
     };
     try { const job = await api("/api/jobs", { json: body }); say(`job ${job.id} ${job.status}`); await refreshJobs(); }
