@@ -18,7 +18,12 @@ import pretty_midi
 from cantabile_core.performance import atomic_write_bytes
 
 SAMPLE_RATE = 22050  # Hz; the metrics' spectrograms are defined at this rate.
-GAIN = 0.5  # FluidSynth master gain, fixed for every render.
+GAIN = 0.5  # FluidSynth master gain, fixed for every render (higher clips inside FluidSynth's 16 bits).
+# A fixed level applied after FluidSynth, the same for every clip: the loudest bundled
+# reference (nocturne, written up to velocity 78) then peaks near -3 dBFS, so an export is
+# heard at a normal listening level. It cannot depend on the clip: the metrics compare
+# absolute loudness (a pp excerpt such as clair_de_lune stays ~10 dB quieter, as written).
+OUTPUT_GAIN = 12.0  # +21.6 dB
 TAIL_SECONDS = 1.0  # release tail kept after the last event.
 PIANO_PRESET = 0  # bank 0, preset 0: the soundfont's acoustic grand piano.
 
@@ -66,7 +71,7 @@ def render(pm: pretty_midi.PrettyMIDI, sample_rate: int = SAMPLE_RATE, sf2: Opti
         chunks.append(synth.get_samples(tail))
     finally:
         synth.delete()
-    stereo = np.concatenate(chunks).astype(np.float32) / 32768.0
+    stereo = np.concatenate(chunks).astype(np.float32) * (OUTPUT_GAIN / 32768.0)
     return stereo.reshape(-1, 2).mean(axis=1)
 
 

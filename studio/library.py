@@ -9,6 +9,7 @@ import multiprocessing
 import os
 import re
 import shutil
+import time
 import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -25,6 +26,7 @@ MAX_UPLOAD_SECONDS = 15 * 60.0
 PARSE_TIMEOUT_S = 60.0  # reading an upload runs in its own process, killed after this
 MAX_UPLOADS = 50  # kept uploads, oldest removed first (never the one playing)
 MAX_UPLOADS_BYTES = 50 * 2**20
+LISTING_TTL_S = 2.0
 _SAFE = re.compile(r"[^A-Za-z0-9_-]+")
 
 
@@ -120,6 +122,7 @@ class Library:
         self.jobs_dir = self.data_dir / "jobs"
         self.shipped_dir = shipped_dir
         self.extra_checkpoint = extra_checkpoint
+        self._listings: Dict[str, Tuple[float, List[PolicyEntry]]] = {}
 
     # Songs.
 
@@ -198,6 +201,15 @@ class Library:
     # Policies.
 
     def policies(self, song_name: str) -> List[PolicyEntry]:
+        """Every policy that can play `song_name`. Listed from configs (never weights) and
+        kept for LISTING_TTL_S, so pages polling the state do not re-read the disk each time."""
+        now = time.monotonic()
+        cached = self._listings.get(song_name)
+        if cached is None or now - cached[0] > LISTING_TTL_S:
+            cached = self._listings[song_name] = (now, self._policies(song_name))
+        return cached[1]
+
+    def _policies(self, song_name: str) -> List[PolicyEntry]:
         entries = [NO_POLICY, KINEMATIC]
         song_dir = self.shipped_dir / song_name
         if song_dir.is_dir():
@@ -249,17 +261,18 @@ class Library:
         return PolicyEntry(pid, f"{label}: {method}, {config['steps']:,} steps", method, int(config["steps"]), source, path)
 
     def policy(self, song_name: str, policy_id: str) -> PolicyEntry:
-        for entry in self.policies(song_name):
+        entries = self._policies(song_name)  # fresh: a job's checkpoint may have just appeared
+        for entry in entries:
             if entry.id == policy_id:
                 return entry
-        valid = ", ".join(e.id for e in self.policies(song_name))
+        valid = ", ".join(e.id for e in entries)
         raise UnknownName(f"unknown policy {policy_id!r} for {song_name}; valid: {valid}")
 
     def default_policy(self, song_name: str) -> PolicyEntry:
         """A checkpoint given on the command line; else the shipped residual on the
         kinematic base where one ships; else the kinematic pianist, which plays every song
         better than the policies trained from scratch that ship (RESULTS.md)."""
-        entries = self.policies(song_name)
+        entries = self._policies(song_name)
         for preferred in ("cli", "shipped:residual_kinematic"):
             for e in entries:
                 if e.id == preferred:

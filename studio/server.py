@@ -215,12 +215,17 @@ def create_app(studio: Studio, port: int = 8080, allow_hosts=()) -> FastAPI:
                 "policies": studio.library.as_dicts(s.song.name)}
 
     @app.get("/api/roll")
-    def roll(since: int = 0, generation: int = -1):
+    def roll(since: int = 0, generation: int = -1, notes_version: int = -1):
+        """Increments: the onsets after `since`, and the score notes only when their targets
+        changed since `notes_version` (a long song's notes are sent once, not every poll)."""
         s = studio.session
         if generation != s.generation:
-            since = 0
+            since, notes_version = 0, -1
+        notes = s.score_notes()  # (cached) before the version is read, so the two agree
+        version = s.notes_version
         return {"generation": s.generation, "step": s.step, "steps": s.env.steps_per_episode, "intensity": s.intensity,
-                "notes": s.score_notes(), "onsets": s.onsets_since(max(since, 0)), "since": max(since, 0)}
+                "notes_version": version, "notes": notes if notes_version != version else None,
+                "onsets": s.onsets_since(max(since, 0)), "since": max(since, 0)}
 
     @app.post("/api/intensity")
     def intensity(body: IntensityBody):

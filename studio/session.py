@@ -7,6 +7,7 @@ intensity command set from the page is applied at the next control step: in the
 look-ahead the policy sees and in the targets the piano roll and the metrics use.
 """
 
+import itertools
 import threading
 import time
 import traceback
@@ -22,6 +23,7 @@ from cantabile_core.rewards import command_velocity
 from studio.library import KINEMATIC, NO_POLICY, PolicyEntry
 from studio.scene import NEAR_STEPS, PianoScene, classify
 
+_VERSIONS = itertools.count(1)  # generations and note versions, never repeated in one studio
 SPEEDS = (0.25, 0.5, 1.0, 1.5, 2.0, 4.0)
 MAX_SPEED = 0.0  # 0 = as fast as the machine allows (benchmarks)
 
@@ -60,10 +62,12 @@ class LiveSession:
         self.waiting = not playing  # at step 0 until the first Play: no one has seen it start
         self.finished = False
         self.error: Optional[str] = None  # why the loop stopped, when a step raised
-        self.generation = 0  # bumps on restart, so the page can drop stale marks
+        self.generation = 0  # a new number on restart (unique across sessions), so the page drops stale marks
         self.timing = Timing()
         self._pending_intensity: Optional[float] = None
         self._requested_at: Optional[float] = None
+        self._requested_step = 0
+        self._pending_lock = threading.Lock()
         self._stop = threading.Event()
         self._on_finish: List[Callable[["LiveSession"], None]] = []
         self._reset_state()
@@ -81,9 +85,10 @@ class LiveSession:
                 self._pending_intensity = None
             self.onsets: List[Onset] = []
             self.key_states: List[np.ndarray] = []
+            self.notes_version = next(_VERSIONS)  # the score notes' targets changed
             self.finished = False
             self.error = None
-            self.generation += 1
+            self.generation = next(_VERSIONS)
             if self.scene is not None:
                 self.scene.update(np.zeros(C.NUM_KEYS, dtype=bool), self.env.physics)
 
@@ -106,7 +111,7 @@ class LiveSession:
         c = float(c)
         if not (C.INTENSITY_MIN <= c <= C.INTENSITY_MAX):
             raise ValueError(f"intensity must be within [{C.INTENSITY_MIN}, {C.INTENSITY_MAX}], got {c}")
-        with self.lock:
+        with self._pending_lock:  # not the session lock: a request never waits for a control step
             self._pending_intensity = c
             self._requested_at = time.perf_counter()
             self._requested_step = self.step
@@ -158,22 +163,29 @@ class LiveSession:
                 delay = next_tick - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
-                elif delay < -0.5:
-                    next_tick = time.perf_counter()  # fell far behind (e.g. paused): do not race
+                else:
+                    time.sleep(0)  # behind: still let a waiting request take the lock between steps
+                    if delay < -0.5:
+                        next_tick = time.perf_counter()  # fell far behind (e.g. paused): do not race
+            else:
+                time.sleep(0)
 
     def advance(self) -> bool:
         """One control step. Returns True when this step ended the song."""
         with self.lock:
             if self.finished:
                 return False
-            if self._pending_intensity is not None:
-                self.env.set_intensity(self._pending_intensity)
+            with self._pending_lock:
+                pending, requested_step, requested_at = self._pending_intensity, self._requested_step, self._requested_at
+                self._pending_intensity = None
+            if pending is not None:
+                self.env.set_intensity(pending)
                 self.obs = self.env.observation()
                 self.timing.intensity_applied.append({
-                    "c": self._pending_intensity, "requested_step": self._requested_step, "applied_step": self.step,
-                    "latency_s": time.perf_counter() - self._requested_at,
+                    "c": pending, "requested_step": requested_step, "applied_step": self.step,
+                    "latency_s": time.perf_counter() - requested_at,
                 })
-                self._pending_intensity = None
+                self.notes_version = next(_VERSIONS)
             result = self.env.step(self.policy(self.obs))
             self.obs = result.observation
             t = self.step - 1
@@ -205,7 +217,16 @@ class LiveSession:
     # What the page shows.
 
     def score_notes(self) -> List[Dict]:
-        """Every score note with its written velocity and its commanded target (c at its step)."""
+        """Every score note with its written velocity and its commanded target (c at its
+        step). Cached: they change only when c does (`notes_version`), not every step."""
+        with self.lock:
+            key = (self.notes_version, self._pending_intensity)
+            cached = getattr(self, "_notes_cache", None)
+            if cached is None or cached[0] != key:
+                self._notes_cache = (key, self._score_notes())
+            return self._notes_cache[1]
+
+    def _score_notes(self) -> List[Dict]:
         targets = self.env.task.targets
         history = self.env.task.performance.intensity
         current = self.intensity
@@ -221,7 +242,16 @@ class LiveSession:
         return notes
 
     def totals(self) -> Dict:
-        """Running Note F1, Onset F1, Velocity MAE and Velocity F1 up to the current step."""
+        """Running Note F1, Onset F1, Velocity MAE and Velocity F1 up to the current step
+        (computed once per control step, however many pages poll)."""
+        with self.lock:
+            key = (self.generation, len(self.key_states), self.notes_version)
+            cached = getattr(self, "_totals_cache", None)
+            if cached is None or cached[0] != key:
+                self._totals_cache = (key, self._totals())
+            return self._totals_cache[1]
+
+    def _totals(self) -> Dict:
         with self.lock:
             steps = len(self.key_states)
             targets = self.env.task.targets

@@ -114,3 +114,24 @@ def test_score_metrics_cli_json(tmp_path):
     data = json.loads(out.stdout)
     assert set(data) == {"note_f1", "onset_f1", "velocity_mae", "velocity_f1", "mel_l2", "loudness_corr"}
     assert data["velocity_mae"] == 10.0
+
+
+def test_renders_are_audible_at_one_fixed_gain():
+    """The loudest bundled reference (nocturne) peaks near -3 dBFS; every clip gets the
+    same gain, so a quieter score renders quieter (absolute loudness is what the metrics
+    compare) and a louder velocity renders louder."""
+    from cantabile_core import audio, performance, songs
+    from cantabile_core.env import CantabileEnv
+
+    def peak_db(samples):
+        return 20 * np.log10(np.abs(samples).max())
+
+    peaks = {}
+    for name in ("nocturne", "clair_de_lune"):
+        env = CantabileEnv(songs.load(name))
+        env.reset(seed=0)
+        peaks[name] = peak_db(audio.render(performance.reference_midi(env.task.targets, [1.0])))
+    assert -6.0 <= peaks["nocturne"] <= -1.0, peaks
+    assert peaks["clair_de_lune"] < peaks["nocturne"] - 6, peaks  # written pp-p against f
+    soft, loud = (peak_db(audio.render(midi([(60, 0.0, 0.5, v)]))) for v in (40, 100))
+    assert loud > soft + 6

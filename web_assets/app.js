@@ -89,10 +89,10 @@ async function refreshState() {
 
 async function refreshRoll() {
   const since = view.generation === view.state?.generation ? view.onsets.length : 0;
-  const r = await api(`/api/roll?since=${since}&generation=${view.generation}`);
+  const r = await api(`/api/roll?since=${since}&generation=${view.generation}&notes_version=${view.notesVersion ?? -1}`);
   if (r.generation !== view.generation) view.onsets = [];
   view.generation = r.generation;
-  view.notes = r.notes;
+  if (r.notes !== null) { view.notes = r.notes; view.notesVersion = r.notes_version; }
   view.onsets = view.onsets.concat(r.onsets);
   view.step = r.step;
   view.steps = r.steps;
