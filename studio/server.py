@@ -9,6 +9,7 @@ server streams the 3D scene on the next free port; the page embeds it. Binds to
 
 import argparse
 import os
+import secrets
 import shutil
 import socket
 import sys
@@ -26,7 +27,7 @@ from cantabile_core import audio, checkpoints, performance as perf_io, songs
 from cantabile_core.cli import positive_int
 from cantabile_core.train import METHODS
 
-from studio.guard import Guard, allowed_hosts
+from studio.guard import Guard, allowed_hosts, host_name
 from studio.jobs import JobConflict, JobError, JobManager, UnknownJob
 from studio.library import KINEMATIC, MAX_UPLOAD_BYTES, Library, LibraryError, TooLarge, UnknownName
 from studio.scene import set_initial_camera
@@ -175,11 +176,12 @@ def status_of(error: Exception) -> int:
     return next(code for kind, code in STATUS if isinstance(error, kind))
 
 
-def create_app(studio: Studio, port: int = 8080, allow_hosts=()) -> FastAPI:
-    """The page and its API. Only Host headers naming this studio are served, and changes
-    only from its own page (studio/guard.py); every error is `{"error": "..."}`."""
+def create_app(studio: Studio, port: int = 8080, allow_hosts=(), token: Optional[str] = None) -> FastAPI:
+    """The page and its API. Only Host headers naming this studio are served, changes only
+    from its own page, and with a `token` only to whoever has it (studio/guard.py); every
+    error is `{"error": "..."}`."""
     app = FastAPI(title="Cantabile Studio")
-    app.add_middleware(Guard, hosts=allowed_hosts(studio.host, port, allow_hosts))
+    app.add_middleware(Guard, hosts=allowed_hosts(studio.host, port, allow_hosts), token=token)
 
     def bad(error, code: Optional[int] = None):
         raise HTTPException(status_code=code or status_of(error), detail=str(error))
@@ -343,6 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
                    help="also answer requests whose Host is NAME (when serving the studio under that name on purpose)")
+    p.add_argument("--no-token", action="store_true",
+                   help="serve without the per-launch token (only on a machine no one else uses)")
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--viser-port", type=int, default=None, help="port of the 3D scene (default: a free one)")
     p.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, help="uploads and training jobs")
@@ -381,8 +385,11 @@ def main(argv=None) -> int:
         print(f"cantabile-studio: error: cannot listen on {args.host}:{args.port}: {error}", file=sys.stderr)
         return 2
     sock.listen(128)
-    server = uvicorn.Server(uvicorn.Config(create_app(studio, args.port, args.allow_host), log_level="warning"))
-    print(f"Cantabile Studio: open http://{args.host}:{args.port}/", flush=True)
+    token = None if args.no_token else secrets.token_urlsafe(18)
+    app = create_app(studio, args.port, args.allow_host, token)
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
+    query = f"?token={token}" if token else ""
+    print(f"Cantabile Studio: open http://{host_name(args.host)}:{args.port}/{query}", flush=True)
     try:
         server.run(sockets=[sock])
     finally:

@@ -310,3 +310,24 @@ def test_uploads_are_capped_and_kept_under_a_quota(tmp_path, monkeypatch):
     assert info["notes"] == 1
     # over the quota: the oldest that is not playing goes
     assert set(lib.song_names()) - set(library_module.songs.BUNDLED) == {names[0], third}
+
+
+def test_a_launch_token_keeps_other_local_clients_out(studio):
+    """With a token (what `cantabile-studio` always makes), a client without it gets 401,
+    the page without it says where the address is; the printed URL sets a SameSite=Strict
+    cookie that every later request of the page carries."""
+    client = TestClient(create_app(studio, PORT, token="s3cret-token"), base_url=BASE)
+    r = client.get("/api/state")
+    assert r.status_code == 401 and "X-Cantabile-Token" in r.json()["error"]
+    assert client.get("/api/state", headers={"X-Cantabile-Token": "wrong"}).status_code == 401
+    assert client.post("/api/control", json={"action": "play"}).status_code == 401
+    r = client.get("/")
+    assert r.status_code == 401 and "?token=" in r.text
+    assert client.get("/api/state?token=s3cret-token").status_code == 401  # only the page takes it from the URL
+    assert client.get("/api/state", headers={"X-Cantabile-Token": "s3cret-token"}).status_code == 200
+    r = client.get("/?token=s3cret-token")
+    assert r.status_code == 200 and "Cantabile Studio" in r.text
+    cookie = r.headers["set-cookie"]
+    assert "HttpOnly" in cookie and "SameSite=Strict" in cookie
+    assert client.get("/api/state").status_code == 200  # the cookie, as the browser sends it
+    assert client.post("/api/control", json={"action": "play"}).status_code == 200

@@ -74,14 +74,20 @@ def wait_until(predicate, timeout: float, interval: float = 0.25, what: str = "c
 
 class StudioProcess:
     def __init__(self, proc: subprocess.Popen, url: str, output: list):
+        """`url` is what the studio printed: its address and its per-launch token."""
         self.proc = proc
-        self.url = url.rstrip("/")
+        self.page_url = url
+        self.url = url.split("?", 1)[0].rstrip("/")
+        self.token = url.split("?token=", 1)[1]
         self.output = output
 
     def api(self, path: str, json_body=None, timeout: float = 60):
         data = None if json_body is None else json.dumps(json_body).encode()
+        headers = {"X-Cantabile-Token": self.token}
+        if data is not None:
+            headers["Content-Type"] = "application/json"
         request = urllib.request.Request(self.url + path, data=data, method="POST" if data is not None else "GET",
-                                         headers={"Content-Type": "application/json"} if data is not None else {})
+                                         headers=headers)
         with urllib.request.urlopen(request, timeout=timeout) as response:
             return json.loads(response.read())
 
@@ -113,7 +119,7 @@ def studio(tmp_path_factory):
         if proc.poll() is not None or time.monotonic() > deadline:
             _stop(proc)
             pytest.fail(f"cantabile-studio did not come up (rc={proc.poll()}):\n{''.join(output[-60:])}")
-    assert found["url"] == f"http://127.0.0.1:{port}/"
+    assert re.fullmatch(rf"http://127\.0\.0\.1:{port}/\?token=[\w-]{{20,}}", found["url"]), found["url"]
     server = StudioProcess(proc, found["url"], output)
     # The line is printed just before uvicorn binds the port: wait until it answers.
     try:
@@ -178,7 +184,7 @@ def open_page(browser, studio):
     page = browser.new_page()
     page.errors = []
     page.on("pageerror", lambda error: page.errors.append(str(error)))
-    page.goto(studio.url + "/")
+    page.goto(studio.page_url)
     page.wait_for_function("view.state !== null && view.notes.length > 0", timeout=30_000)
     return page
 
