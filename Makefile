@@ -4,7 +4,7 @@
 SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
-APT_PACKAGES := build-essential python3-dev portaudio19-dev libfluidsynth3 chromium chromium-driver
+APT_PACKAGES := build-essential python3-dev portaudio19-dev libfluidsynth3 chromium chromium-driver libegl1 libgl1-mesa-dri
 SONG ?= clair_de_lune
 OUT ?= runs/rollout-$(SONG)
 

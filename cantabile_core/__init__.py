@@ -1,8 +1,20 @@
 """Cantabile: dynamics-aware bimanual robotic piano performance on RoboPianist."""
 
 import contextlib
+import ctypes.util
+import os
 import sys
 import warnings
+
+# Offscreen rendering (videos, Gymnasium's render) needs MuJoCo's OpenGL backend chosen
+# before mujoco or dm_control is first imported: they read MUJOCO_GL once, at import. With
+# no display, EGL (Mesa's llvmpipe on a CPU machine) or else OSMesa; set only when the
+# library is there, since dm_control refuses to import with a named backend it lacks.
+if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+    for backend, library in (("egl", "EGL"), ("osmesa", "OSMesa")):
+        if ctypes.util.find_library(library):
+            os.environ["MUJOCO_GL"] = backend
+            break
 
 # robopianist imports a GLFW viewer and pydub it never uses here; on a headless
 # machine they only warn, so keep those warnings out of every command's output.

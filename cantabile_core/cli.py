@@ -100,6 +100,15 @@ def cmd_score_metrics(args) -> int:
     return 0
 
 
+def _video_size(text: str):
+    from cantabile_core import video
+
+    try:
+        return video.parse_size(text)
+    except video.VideoError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
 def cmd_rollout(args) -> int:
     from cantabile_core import env as env_lib, evaluation, rollout
 
@@ -126,7 +135,26 @@ def cmd_rollout(args) -> int:
     print(f"wrote {args.out}/performance.mid, reference.mid, performance.wav, reference.wav, metrics.json")
     _print_metrics(scores, False)
     print(f"{'onsets':<15}{scores['executed_onsets']} executed / {scores['score_onsets']} in the score, {result.steps} steps")
+    if args.video is not None:
+        _write_video(args, song)
     return 0
+
+
+def _write_video(args, song) -> None:
+    """The same deterministic episode again, rendered at --fps with its audio (video.py)."""
+    from cantabile_core import evaluation, rollout, video
+
+    source = args.checkpoint if args.checkpoint is not None else args.policy
+    env, policy = rollout.build_policy(source, song, args.intensity, args.seed,
+                                       args.fingering if args.checkpoint is None else "auto")
+    try:
+        with evaluation._one_thread():
+            written = video.performance_video(env, policy, args.video, args.fps, args.size, args.camera,
+                                              progress=sys.stderr.isatty())
+    except video.VideoError as error:
+        raise UsageError(str(error)) from None
+    print(f"wrote {written['path']}: {written['frames']} frames at {written['fps']} fps "
+          f"({written['video_s']:.2f} s) with {written['audio_s']:.2f} s of audio")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -160,6 +188,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="initial state (and the random policy); 0 is what `cantabile eval` plays")
     p.add_argument("--tau", type=_positive, default=C.VELOCITY_F1_TOLERANCE)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--video", type=Path, default=None, metavar="OUT.mp4",
+                   help="also write an H.264 MP4 of the episode with its audio (offscreen CPU rendering)")
+    p.add_argument("--fps", type=int, default=20, help="video frames per second (20 = one per control step)")
+    p.add_argument("--size", type=_video_size, default=(640, 360), metavar="WxH", help="video frame size (default 640x360)")
+    p.add_argument("--camera", default="overview",
+                   help="overview (the keyboard and both hands, from beyond the keys) or a model camera: "
+                        "piano/closeup, piano/left, piano/right, piano/back, piano/egocentric, piano/topdown")
     p.set_defaults(func=cmd_rollout)
 
     from cantabile_core import sweep_cli, train_cli

@@ -7,7 +7,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-os.environ.setdefault("MUJOCO_GL", "disable")
+# MUJOCO_GL: left to the package (cantabile_core/__init__.py picks EGL or OSMesa offscreen), as the product runs.
 # The product runs its networks on one thread (trainer, eval, studio). Tests do the same:
 # on a busy 2-core machine, OpenMP threads waiting on each other make a small network's
 # thousands of kernels crawl (the point-mass test took over 20 minutes beside two runs).
