@@ -15,7 +15,7 @@ H.264 video and AAC audio are muxed by PyAV, whose wheels carry their own FFmpeg
 import os
 from fractions import Fraction
 from pathlib import Path
-from typing import Callable, Iterator, Optional, Tuple
+from typing import Callable, Iterator, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -110,16 +110,27 @@ def frame_steps(steps: int, fps: int) -> Iterator[int]:
 
 
 def record(env, policy: Callable[[np.ndarray], np.ndarray], fps: int = DEFAULT_FPS, size=DEFAULT_SIZE,
-           camera: str = DEFAULT_CAMERA, progress: bool = False, on_frame: Optional[Callable[[int, int], None]] = None):
-    """Plays one episode, rendering frames at `fps`; returns (frames, steps taken).
+           camera: str = DEFAULT_CAMERA, progress: bool = False, on_frame: Optional[Callable[[int, int], None]] = None,
+           intensity_schedule: Optional[Sequence[float]] = None, steps: Optional[int] = None):
+    """Plays one episode (or its first `steps`), rendering frames at `fps`; returns
+    (frames, steps taken).
 
-    `env` must be freshly built (its reset happens here); `on_frame(done, total)` reports
-    progress (the studio's export uses it)."""
+    `env` must be freshly built (its reset happens here). `intensity_schedule[t]` is c
+    at step t, applied before that step as the studio applies the slider, so a live
+    performance replays exactly; `on_frame(done, total)` reports progress."""
     if not 1 <= fps <= 120:
         raise VideoError(f"--fps must be within 1..120, got {fps}")
     obs = env.reset()
     renderer = FrameRenderer(env.physics, size, camera)
-    total = len(list(frame_steps(env.steps_per_episode, fps)))
+    length = env.steps_per_episode if steps is None else min(steps, env.steps_per_episode)
+
+    def act(obs, t):
+        if intensity_schedule is not None and t < len(intensity_schedule) and intensity_schedule[t] != env.task.intensity:
+            env.set_intensity(float(intensity_schedule[t]))
+            obs = env.observation()
+        return env.step(policy(obs))
+
+    total = len(list(frame_steps(length, fps)))
     bar = None
     if progress:
         from tqdm import tqdm
@@ -127,9 +138,9 @@ def record(env, policy: Callable[[np.ndarray], np.ndarray], fps: int = DEFAULT_F
         bar = tqdm(total=total, unit="frame", desc="video")
     frames, taken, done = [], 0, False
     try:
-        for k, need in enumerate(frame_steps(env.steps_per_episode, fps)):
+        for k, need in enumerate(frame_steps(length, fps)):
             while taken < need and not done:
-                result = env.step(policy(obs))
+                result = act(obs, taken)
                 obs, taken = result.observation, taken + 1
                 done = result.terminated or result.truncated
             frames.append(renderer.render(env.physics))
@@ -137,8 +148,8 @@ def record(env, policy: Callable[[np.ndarray], np.ndarray], fps: int = DEFAULT_F
                 bar.update(1)
             if on_frame is not None:
                 on_frame(k + 1, total)
-        while not done and taken < env.steps_per_episode:  # the audio covers the whole episode
-            result = env.step(policy(obs))
+        while not done and taken < length:  # the audio covers the whole of it
+            result = act(obs, taken)
             obs, taken = result.observation, taken + 1
             done = result.terminated or result.truncated
     finally:
@@ -187,11 +198,12 @@ def write_mp4(frames, samples: np.ndarray, path: Path, fps: int = DEFAULT_FPS,
 
 
 def performance_video(env, policy, path: Path, fps: int = DEFAULT_FPS, size=DEFAULT_SIZE,
-                      camera: str = DEFAULT_CAMERA, progress: bool = False, on_frame=None) -> dict:
+                      camera: str = DEFAULT_CAMERA, progress: bool = False, on_frame=None,
+                      intensity_schedule: Optional[Sequence[float]] = None, steps: Optional[int] = None) -> dict:
     """Plays, renders and writes the MP4 of one episode; returns what was written."""
     from cantabile_core import audio, performance as perf_io
 
-    frames, steps = record(env, policy, fps, size, camera, progress, on_frame)
+    frames, steps = record(env, policy, fps, size, camera, progress, on_frame, intensity_schedule, steps)
     samples = audio.render(perf_io.performance_midi(env.task.performance, steps))
     write_mp4(frames, samples, path, fps)
     return {"path": str(path), "frames": len(frames), "fps": fps, "steps": steps,

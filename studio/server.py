@@ -32,6 +32,7 @@ from studio.jobs import JobConflict, JobError, JobManager, UnknownJob
 from studio.library import KINEMATIC, MAX_UPLOAD_BYTES, Library, LibraryError, TooLarge, UnknownName
 from studio.scene import set_initial_camera
 from studio.session import SPEEDS, LiveSession
+from studio.video_export import VideoExport
 
 import web_assets
 
@@ -60,6 +61,7 @@ class Studio:
         set_initial_camera(self.viser)
         self.lock = threading.RLock()
         self.render_lock = threading.Lock()
+        self.video = VideoExport(self.library.data_dir / "video")
         self.session: Optional[LiveSession] = None
         self.renders = {}
         song_obj = self.library.load_song(song)
@@ -120,22 +122,39 @@ class Studio:
             old = self.library.data_dir / "renders" / str(number - 2)
             if old.is_dir():
                 shutil.rmtree(old, ignore_errors=True)
-            played = sorted(set(s.env.task.performance.intensity)) or [s.intensity]
             self.renders = {"key": key, "number": number, "dir": directory, "steps": files["steps"],
-                            "intensity": f"c{played[0]:.2f}" + (f"-{played[-1]:.2f}" if len(played) > 1 else "")}
+                            "intensity": intensity_label(s.env.task.performance.intensity or [s.intensity])}
             return self.renders
 
-    def export_name(self, suffix: str) -> str:
+    def export_name(self, suffix: str, intensity: Optional[str] = None) -> str:
         """song_policy_cINTENSITY (the c actually played; a range if it changed)."""
-        s, r = self.session, self.renders
+        s = self.session
         safe = lambda text: "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in text)
-        return f"{safe(s.song.name)}_{safe(s.policy_entry.id)}_{r['intensity']}.{suffix}"
+        return f"{safe(s.song.name)}_{safe(s.policy_entry.id)}_{intensity or self.renders['intensity']}.{suffix}"
+
+    def start_video(self, fps: int) -> dict:
+        """Exports the performance so far (its song, policy and c at every step) as an MP4."""
+        s = self.session
+        with s.lock:
+            steps = len(s.key_states)
+            schedule = list(s.env.task.performance.intensity[:steps])
+        entry = s.policy_entry
+        source = str(entry.path) if entry.path is not None else ("kinematic" if entry.id == KINEMATIC.id else "zero")
+        name = self.export_name("mp4", intensity_label(schedule or [s.intensity]))
+        return self.video.start(self.library.train_argument(s.song.name), source, schedule, steps, fps, name)
 
     def close(self) -> None:
+        self.video.close()
         if self.session is not None:
             self.session.close()
         self.jobs.close()
         self.viser.stop()
+
+
+def intensity_label(played) -> str:
+    """c0.80, or c0.60-1.20 when c changed during the performance."""
+    played = sorted(set(played))
+    return f"c{played[0]:.2f}" + (f"-{played[-1]:.2f}" if len(played) > 1 else "")
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -156,6 +175,13 @@ class ControlBody(BaseModel):
 class SelectBody(BaseModel):
     song: Optional[str] = None
     policy: Optional[str] = None
+
+
+VIDEO_FPS = (5, 10, 20)
+
+
+class VideoBody(BaseModel):
+    fps: int = 20
 
 
 class JobBody(BaseModel):
@@ -289,6 +315,28 @@ def create_app(studio: Studio, port: int = 8080, allow_hosts=(), token: Optional
         key, media, suffix = files[kind]
         r = studio.render()  # the performance as it stands (reused if it has not moved on)
         return FileResponse(r["dir"] / key, media_type=media, filename=studio.export_name(suffix))
+
+    @app.post("/api/video")
+    def video_start(body: VideoBody):
+        if body.fps not in VIDEO_FPS:
+            bad(f"fps must be one of {', '.join(map(str, VIDEO_FPS))}, got {body.fps}", 422)
+        try:
+            return studio.start_video(body.fps)
+        except RuntimeError as error:
+            bad(error, 409)
+        except ValueError as error:
+            bad(error, 409)
+
+    @app.get("/api/video")
+    def video_status():
+        return studio.video.status()
+
+    @app.get("/api/video/file")
+    def video_file():
+        path = studio.video.file()
+        if path is None:
+            bad("no finished video export; start one with POST /api/video", 404)
+        return FileResponse(path, media_type="video/mp4", filename=studio.video.status()["name"])
 
     @app.post("/api/upload")
     async def upload(file: UploadFile = File(...)):

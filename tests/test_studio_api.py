@@ -331,3 +331,10 @@ def test_a_launch_token_keeps_other_local_clients_out(studio):
     assert "HttpOnly" in cookie and "SameSite=Strict" in cookie
     assert client.get("/api/state").status_code == 200  # the cookie, as the browser sends it
     assert client.post("/api/control", json={"action": "play"}).status_code == 200
+
+
+def test_video_export_input_is_checked(client):
+    r = client.post("/api/video", json={"fps": 7})
+    assert r.status_code == 422 and "fps must be one of 5, 10, 20" in r.json()["error"]
+    assert client.get("/api/video/file").status_code == 404
+    assert client.get("/api/video").json()["status"] in ("idle", "running", "done", "failed")

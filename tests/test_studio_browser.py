@@ -624,6 +624,39 @@ def test_exports_are_valid_files(page, studio, artifacts_dir):
     assert frames > 0 and rate >= 8000 and channels in (1, 2)
 
 
+def test_video_export_renders_the_performance_so_far(page, studio, artifacts_dir):
+    """Export video replays the performance so far (song, policy, c at each step) in the
+    background, shows its progress and offers the MP4, whose streams match it."""
+    import av
+
+    set_intensity(page, studio, 0.75)
+    restart(page, studio)
+    wait_until(lambda: studio.api("/api/state")["step"] >= 30, 60, what="30 steps at c=0.75")
+    pause(page, studio)
+    try:
+        steps = studio.api("/api/state")["step"]
+        page.select_option("#video-fps", "5")
+        page.click("#export-video")
+        wait_until(lambda: "rendering frame" in page.inner_text("#video-status") or
+                   page.is_visible("#video-file"), 120, what="the export's progress")
+        page.wait_for_selector("#video-file", state="visible", timeout=600_000)
+        with page.expect_download(timeout=90_000) as info:
+            page.click("#video-file")
+        download = info.value
+        path = artifacts_dir / "studio_export.mp4"
+        download.save_as(path)
+    finally:
+        page.click("#play")
+    name = download.suggested_filename
+    assert SONG in name and "c0.75" in name and name.endswith(".mp4"), name
+    with av.open(str(path)) as container:
+        frames = sum(1 for _ in container.decode(video=0))
+        audio_s = float(container.streams.audio[0].duration * container.streams.audio[0].time_base)
+    assert abs(frames / 5 - steps * DT) <= 1 / 5 + 1e-9, (frames, steps)
+    assert audio_s >= steps * DT - 0.05
+    print(f"video export: {name}, {frames} frames at 5 fps for {steps} steps, {audio_s:.2f} s of audio")
+
+
 def test_training_job_progress_and_cancel(page, studio, artifacts_dir):
     pause(page, studio)  # leaves the CPU to the trainer
     before = {j["id"] for j in studio.api("/api/jobs")["jobs"]}

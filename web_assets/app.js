@@ -251,6 +251,26 @@ async function loadAudio() {
   } catch (e) { if (token === view.audioToken) say(e.message, true); }
 }
 
+// --- Video export ----------------------------------------------------------------------
+
+async function refreshVideo() {
+  const v = await api("/api/video");
+  const status = $("video-status"), link = $("video-file");
+  if (v.status === "running") status.textContent = v.total ? `rendering frame ${v.done} / ${v.total}` : "starting…";
+  else if (v.status === "done") status.textContent = `ready (${v.video_s.toFixed(1)} s of video, made in ${v.seconds} s)`;
+  else if (v.status === "failed") status.textContent = `failed: ${v.error}`;
+  else status.textContent = "";
+  link.hidden = v.status !== "done";
+  if (v.status === "done") link.download = v.name;
+  $("export-video").disabled = v.status === "running";
+  return v;
+}
+
+async function exportVideo() {
+  try { await api("/api/video", { json: { fps: Number($("video-fps").value) } }); await refreshVideo(); }
+  catch (e) { say(e.message, true); }
+}
+
 // --- Jobs ----------------------------------------------------------------------------
 
 function drawCurve(canvas, curve) {
@@ -367,6 +387,7 @@ function wire() {
     try { await api("/api/select", { json: { song: e.target.value } }); view.onsets = []; await refreshState(); } catch (err) { say(err.message, true); }
   };
   $("render").onclick = loadAudio;
+  $("export-video").onclick = exportVideo;
   $("upload").onchange = async (e) => {
     const file = e.target.files[0];
     if (!file) return;
@@ -405,4 +426,5 @@ refreshState().then(() => {
   loop(refreshState, 300);
   loop(refreshRoll, 250);
   loop(refreshJobs, 1500);
+  loop(refreshVideo, 1000);
 });
