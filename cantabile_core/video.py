@@ -2,8 +2,9 @@
 
 Frames come from MuJoCo's own `Renderer` on the CPU (`MUJOCO_GL=egl`, which Mesa's
 llvmpipe answers on a machine with no GPU; `osmesa` where EGL is missing). Shadows and
-reflections are off: they cost about 7x per frame on llvmpipe and add nothing a viewer
-needs, while RoboPianist's piano already colours a pressed key green.
+reflections are off (about 7x per frame on llvmpipe) and so is multisampling (3-4x):
+they add nothing a viewer needs, and RoboPianist's piano already colours a pressed key
+green.
 
 Timing: the k-th frame shows the state at time k/fps, i.e. after floor(k/fps / dt)
 control steps (the state at the start of the song for k = 0), so at the default 20 fps
@@ -23,6 +24,7 @@ from cantabile_core import constants as C
 
 DEFAULT_FPS = 20
 DEFAULT_SIZE = (640, 360)
+MSAA_SAMPLES = 0
 DEFAULT_CAMERA = "overview"  # a free camera framing the keyboard and both hands (see `FrameRenderer`)
 
 
@@ -52,13 +54,20 @@ class FrameRenderer:
     def __init__(self, physics, size: Tuple[int, int] = DEFAULT_SIZE, camera: str = DEFAULT_CAMERA):
         use_offscreen_gl()
         import mujoco
+        from mujoco.rendering.classic import gl_context
 
+        backend = getattr(gl_context, "_MUJOCO_GL", os.environ["MUJOCO_GL"])
+        if backend not in ("egl", "osmesa"):
+            raise VideoError(f"offscreen rendering needs MUJOCO_GL=egl (or osmesa) when mujoco is first imported; "
+                             f"it was {backend!r}: set it in the environment, or import cantabile_core before mujoco")
         self.mujoco = mujoco
         model = physics.model.ptr
         width, height = size
         # The offscreen buffer must hold the frame; the model asks for 640x480 by default.
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+        # No multisampling: on llvmpipe 4x MSAA (the model's default) costs 3-4x per frame.
+        model.vis.quality.offsamples = MSAA_SAMPLES
         self.renderer = mujoco.Renderer(model, height=height, width=width)
         flags = self.renderer.scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
