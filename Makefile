@@ -8,7 +8,7 @@ APT_PACKAGES := build-essential python3-dev portaudio19-dev libfluidsynth3 chrom
 SONG ?= clair_de_lune
 OUT ?= runs/rollout-$(SONG)
 
-.PHONY: setup system venv studio rollout test bench
+.PHONY: setup system venv studio rollout test test-fast bench
 
 setup: system venv
 
@@ -34,8 +34,13 @@ studio: setup
 rollout: setup
 	$(VENV)/bin/cantabile rollout --song $(SONG) --out $(OUT)
 
+# One worker per core (pytest-xdist), each test file kept on one worker (module fixtures:
+# one studio, one browser); the browser's file is dispatched first (tests/conftest.py).
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile
+
+test-fast: setup  # between changes: everything but the tests marked slow
+	$(PY) -m pytest -q -n auto --dist loadfile -m "not slow"
 
 bench: setup
 	$(PY) benchmarks/env_step.py

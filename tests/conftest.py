@@ -14,6 +14,16 @@ sys.path.insert(0, str(ROOT))
 torch.set_num_threads(1)
 
 
+# The longest files first: with one worker per core (`make test`), a long file that
+# starts last would run alone at the end.
+FIRST = ("test_studio_browser.py", "test_results.py", "test_video_gym.py", "test_train.py", "test_sweep.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    order = {name: i for i, name in enumerate(FIRST)}
+    items.sort(key=lambda item: order.get(Path(str(item.fspath)).name, len(FIRST)))
+
+
 @pytest.fixture(scope="session")
 def artifacts_dir() -> Path:
     """Where tests leave files a person may want to look at (screenshots, renders)."""

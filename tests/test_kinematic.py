@@ -108,6 +108,7 @@ def test_discovered_fingering_gives_every_note_a_finger_of_the_right_hand():
     assert lowest.finger >= 5 and highest.finger < 5
 
 
+@pytest.mark.slow
 def test_it_plays_a_two_hand_excerpt():
     """The first bars of twinkle (both hands), no training."""
     song = songs.load("twinkle")
@@ -121,6 +122,7 @@ def test_it_plays_a_two_hand_excerpt():
 MIN_TWINKLE_NOTE_F1 = 0.5
 
 
+@pytest.mark.slow
 def test_a_residual_on_the_kinematic_base_trains_and_refuses_a_changed_calibration(tmp_path, monkeypatch):
     from cantabile_core import checkpoints, evaluation, train
 

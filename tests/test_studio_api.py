@@ -195,6 +195,7 @@ def test_job_ids_never_reach_a_path_they_could_not_name(tmp_path):
         jobs.close()
 
 
+@pytest.mark.slow
 def test_a_killed_or_stopped_job_shows_as_failed_and_survives_a_restart(tmp_path):
     jobs = JobManager(tmp_path / "jobs", max_running=1, poll_s=0.2)
     first = jobs.submit("twinkle", "e2e", 100_000, song_arg="twinkle")

@@ -133,6 +133,7 @@ def test_bad_training_input():
     assert r.returncode == 2 and "unknown song" in r.stderr
 
 
+@pytest.mark.slow
 def test_concurrent_training_and_resume_after_kill(tmp_path):
     """A concurrent run killed with SIGKILL resumes from its last checkpoint and finishes."""
     out = tmp_path / "run"
@@ -164,6 +165,7 @@ def test_concurrent_training_and_resume_after_kill(tmp_path):
     assert steps == sorted(steps) and steps[-1] <= 500
 
 
+@pytest.mark.slow
 def test_sigterm_stops_cleanly_and_the_run_resumes_where_it_stopped(tmp_path):
     """SIGTERM (what a scheduler or a session's end sends) saves the state at the current
     step, not the last checkpoint milestone, exits 0, and the same command resumes."""
@@ -222,6 +224,7 @@ def test_resuming_with_other_settings_is_refused(base_run, tmp_path, changed, se
     assert (out / checkpoints.METRICS).read_bytes() == before
 
 
+@pytest.mark.slow
 def test_workers_exit_when_the_learner_is_killed(tmp_path):
     """kill -9 of the learner alone must not leave simulation workers behind (they used to
     hang at exit, flushing transitions into a queue nobody reads)."""
@@ -296,6 +299,7 @@ def test_waiting_for_workers_gives_up_on_silence_and_stops_on_request():
         worker.terminate()
 
 
+@pytest.mark.slow
 def test_rollout_of_a_checkpoint_is_the_rollout_eval_scores(tmp_path):
     """`cantabile rollout --checkpoint` plays the policy in the task it trained in: a run
     with its labels hidden sees the discovered (OT) assignment, not the song's labels."""

@@ -14,6 +14,7 @@ from cantabile_core.env import CantabileEnv, TaskConfig
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_rollout_writes_a_video_whose_streams_match_the_episode_and_its_render(tmp_path):
     import av
 
@@ -100,6 +101,7 @@ def test_gymnasium_env_passes_the_checker_and_matches_the_trainers_observation()
     gym_env.close()
 
 
+@pytest.mark.slow
 def test_the_sb3_example_trains_and_plays():
     pytest.importorskip("stable_baselines3")
     r = subprocess.run([sys.executable, "examples/sb3_sac.py", "--steps", "300", "--learning-starts", "100"],
