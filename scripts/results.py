@@ -7,6 +7,7 @@ evaluation and checks it reproduces the embedded JSON exactly.
 """
 
 import json
+import re
 import platform
 import sys
 from pathlib import Path
@@ -122,6 +123,8 @@ def _steps(row) -> str:
     if row.get("base_steps") is None:
         return f"{row['train_steps']:,} / {row['budget_steps']:,}"
     budget = train.PROTOCOLS[row["protocol"]]
+    if row["method"] == "residual_kinematic":  # the base is the score-driven pianist: nothing to train
+        return f"kinematic base + {row['train_steps']:,} / {budget['residual']:,} (the {row['protocol']} residual budget)"
     return f"{row['base_steps']:,} + {row['train_steps']:,} / {budget['base']:,} + {row['budget_steps']:,}"
 
 
@@ -237,8 +240,19 @@ def default_policy_note(data) -> str:
     )
 
 
+def embedded_numbers() -> dict:
+    """The numbers RESULTS.md embeds (what `render` writes them from)."""
+    match = re.search(r"<!-- results-json\n(.*)\n-->", (ROOT / "RESULTS.md").read_text(), re.S)
+    if not match:
+        raise SystemExit("RESULTS.md has no embedded numbers; run python scripts/results.py")
+    return json.loads(match.group(1))
+
+
 def main() -> None:
-    data = collect()
+    if "--render-only" in sys.argv[1:]:  # re-render the embedded numbers (after a change of wording)
+        data = embedded_numbers()
+    else:
+        data = collect()
     atomic_write_bytes(ROOT / "RESULTS.md", render(data).encode())
     print(f"wrote {ROOT / 'RESULTS.md'}")
 
