@@ -575,8 +575,15 @@ def test_audio_renders_and_plays(page, studio):
     }""")
     assert "error" not in result, result
     start = result["t"]
-    time.sleep(1.5)
-    now = page.evaluate("() => { const a = document.getElementById('audio-performance'); return { paused: a.paused, t: a.currentTime, ended: a.ended }; }")
+    # Under load (a second test worker, a training run) headless Chromium's media clock
+    # was seen to start over a second late (0.00 s after 1.5 s, not paused): poll for the
+    # advance instead of sampling once.
+    probe = "() => { const a = document.getElementById('audio-performance'); return { paused: a.paused, t: a.currentTime, ended: a.ended }; }"
+    deadline = time.monotonic() + 15
+    now = page.evaluate(probe)
+    while not (now["t"] > start + 0.3 or now["ended"]) and time.monotonic() < deadline:
+        time.sleep(0.25)
+        now = page.evaluate(probe)
     page.evaluate("document.getElementById('audio-performance').pause()")
     print(f"performance audio {duration:.2f} s, reference {reference:.2f} s; playback {start:.2f} -> {now['t']:.2f} s")
     # Playback must advance. Headless Chromium with no audio device was seen to pause a
