@@ -101,6 +101,14 @@ class PolicyEntry:
     source: str  # shipped | job | command line | none
     path: Optional[Path]
 
+    @property
+    def rollout_source(self):
+        """What `rollout.build_policy` takes for it: a checkpoint directory, or the name of
+        a policy that needs none (the kinematic pianist, or zero for no policy)."""
+        if self.path is not None:
+            return self.path
+        return "kinematic" if self.method == "kinematic" else "zero"
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["path"] = str(self.path) if self.path else None

@@ -138,10 +138,9 @@ class Studio:
         with s.lock:
             steps = len(s.key_states)
             schedule = list(s.env.task.performance.intensity[:steps])
-        entry = s.policy_entry
-        source = str(entry.path) if entry.path is not None else ("kinematic" if entry.id == KINEMATIC.id else "zero")
         name = self.export_name("mp4", intensity_label(schedule or [s.intensity]))
-        return self.video.start(self.library.train_argument(s.song.name), source, schedule, steps, fps, name)
+        return self.video.start(self.library.train_argument(s.song.name), s.policy_entry.rollout_source, schedule,
+                                steps, fps, name)
 
     def close(self) -> None:
         self.video.close()

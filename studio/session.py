@@ -20,7 +20,7 @@ from cantabile_core import metrics, performance as perf_io, rollout
 from cantabile_core import constants as C
 from cantabile_core.rewards import command_velocity
 
-from studio.library import KINEMATIC, NO_POLICY, PolicyEntry
+from studio.library import NO_POLICY, PolicyEntry
 from studio.scene import NEAR_STEPS, PianoScene, classify
 
 _VERSIONS = itertools.count(1)  # generations and note versions, never repeated in one studio
@@ -52,8 +52,7 @@ class LiveSession:
                  playing: bool = True):
         self.song = song
         self.policy_entry = policy
-        source = policy.path if policy.path is not None else ("kinematic" if policy.id == KINEMATIC.id else "zero")
-        self.env, self.policy = rollout.build_policy(source, song, intensity, seed=0)
+        self.env, self.policy = rollout.build_policy(policy.rollout_source, song, intensity, seed=0)
         self.lock = threading.RLock()
         self.env.reset(seed=0)  # dm_control builds the final Physics on the first reset
         self.scene = PianoScene(viser_server, self.env.physics, self.env.task.piano) if viser_server is not None else None

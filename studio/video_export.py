@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Dict, List, Optional
 
 
-def _export(song_arg: str, policy_source: str, schedule: List[float], steps: int, fps: int, out: str, conn) -> None:
+def _export(song_arg: str, policy_source, schedule: List[float], steps: int, fps: int, out: str, conn) -> None:
     """In the child: replay, render, write; progress and the result go back through `conn`."""
     try:
         from cantabile_core import evaluation, rollout, songs, video
@@ -36,7 +36,7 @@ class VideoExport:
         self.state: Dict = {"status": "idle"}
         self._proc = None
 
-    def start(self, song_arg: str, policy_source: str, schedule: List[float], steps: int, fps: int, name: str) -> Dict:
+    def start(self, song_arg: str, policy_source, schedule: List[float], steps: int, fps: int, name: str) -> Dict:
         with self.lock:
             if self.state["status"] == "running":
                 raise RuntimeError("a video export is already running; wait for it")

@@ -241,6 +241,15 @@ def pause(page, studio) -> None:
     wait_until(lambda: not studio.api("/api/state")["playing"], 30, what="pause")
 
 
+def download(page, selector: str, path):
+    """Clicks a download link or button as a user would; saves the file to `path` and
+    returns the download (its suggested filename is what the browser would name it)."""
+    with page.expect_download(timeout=90_000) as info:
+        page.click(selector)
+    info.value.save_as(path)
+    return info.value
+
+
 def save_screenshot(page, path) -> None:
     """A full-page screenshot for the test artifacts, of the tab brought to the front first.
 
@@ -602,16 +611,9 @@ def test_exports_are_valid_files(page, studio, artifacts_dir):
     pause(page, studio)
     onsets = studio.api("/api/roll")["onsets"]
     try:
-        with page.expect_download(timeout=90_000) as info:
-            page.click("#export-midi")
-        midi = info.value
-        midi_path = artifacts_dir / "studio_export.mid"
-        midi.save_as(midi_path)
-        with page.expect_download(timeout=90_000) as info:
-            page.click("#export-wav")
-        wav = info.value
-        wav_path = artifacts_dir / "studio_export.wav"
-        wav.save_as(wav_path)
+        midi_path, wav_path = artifacts_dir / "studio_export.mid", artifacts_dir / "studio_export.wav"
+        midi = download(page, "#export-midi", midi_path)
+        wav = download(page, "#export-wav", wav_path)
     finally:
         page.click("#play")
     for download, suffix in ((midi, ".mid"), (wav, ".wav")):
@@ -649,14 +651,11 @@ def test_video_export_renders_the_performance_so_far(page, studio, artifacts_dir
         wait_until(lambda: "rendering frame" in page.inner_text("#video-status") or
                    page.is_visible("#video-file"), 120, what="the export's progress")
         page.wait_for_selector("#video-file", state="visible", timeout=600_000)
-        with page.expect_download(timeout=90_000) as info:
-            page.click("#video-file")
-        download = info.value
         path = artifacts_dir / "studio_export.mp4"
-        download.save_as(path)
+        video = download(page, "#video-file", path)
     finally:
         page.click("#play")
-    name = download.suggested_filename
+    name = video.suggested_filename
     assert SONG in name and "c0.75" in name and name.endswith(".mp4"), name
     with av.open(str(path)) as container:
         frames = sum(1 for _ in container.decode(video=0))
