@@ -35,12 +35,12 @@ rollout: setup
 	$(VENV)/bin/cantabile rollout --song $(SONG) --out $(OUT)
 
 # One worker per core (pytest-xdist), each test file kept on one worker (module fixtures:
-# one studio, one browser); the browser's file is dispatched first (tests/conftest.py).
+# one studio, one browser); the longest files are dispatched first (tests/conftest.py).
 test: setup
-	$(PY) -m pytest -q -n auto --dist loadfile
+	$(PY) -m pytest -q -n auto --dist loadfile --no-loadscope-reorder
 
 test-fast: setup  # between changes: everything but the tests marked slow
-	$(PY) -m pytest -q -n auto --dist loadfile -m "not slow"
+	$(PY) -m pytest -q -n auto --dist loadfile --no-loadscope-reorder -m "not slow"
 
 bench: setup
 	$(PY) benchmarks/env_step.py

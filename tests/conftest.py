@@ -15,8 +15,10 @@ torch.set_num_threads(1)
 
 
 # The longest files first: with one worker per core (`make test`), a long file that
-# starts last would run alone at the end.
-FIRST = ("test_studio_browser.py", "test_results.py", "test_video_gym.py", "test_train.py", "test_sweep.py")
+# starts last would run alone at the end. The Makefile passes --no-loadscope-reorder, or
+# pytest-xdist would send the files with the most tests first instead (the sweep's few,
+# long tests then ran alone for 20 minutes at the end).
+FIRST = ("test_sweep.py", "test_studio_browser.py", "test_results.py", "test_train.py", "test_video_gym.py")
 
 
 def pytest_collection_modifyitems(config, items):

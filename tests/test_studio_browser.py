@@ -616,8 +616,8 @@ def test_exports_are_valid_files(page, studio, artifacts_dir):
         wav = download(page, "#export-wav", wav_path)
     finally:
         page.click("#play")
-    for download, suffix in ((midi, ".mid"), (wav, ".wav")):
-        name = download.suggested_filename
+    for saved, suffix in ((midi, ".mid"), (wav, ".wav")):
+        name = saved.suggested_filename
         assert SONG in name and "c0.75" in name and name.endswith(suffix), name
 
     data = midi_path.read_bytes()
