@@ -4,15 +4,17 @@ A base policy that needs no training. At every 50 ms control step it
 
 1. **plans** where each of the ten fingertips should be, from the score and its
    fingering (`plan_strokes`):
-   * a finger whose next note is due is driven through its key, with a strike (how
-     early it starts, how hard its servo is driven) chosen for the commanded
-     velocity g_cmd = clip(round(c g), 1, 127) (`StrikeCalibration`);
+   * a finger whose next note is near waits above that key, at the height its strike
+     falls from;
+   * at the written onset it is driven through the key, with a strike (that height,
+     and how hard its servo is driven) chosen for the commanded velocity
+     g_cmd = clip(round(c g), 1, 127) (`StrikeCalibration`);
    * a finger holding a key keeps it at `HOLD_DEPTH` until the written release;
-   * a finger whose next note is near hovers `HOVER_HEIGHT` above that key;
    * every other fingertip rests above the keys under its place on the hand;
    * each hand's slide along the keyboard (`forearm_tx`) follows the mean of its
      upcoming keys less each finger's offset on the hand (HandelBot's scripted wrist
-     path), smoothed over the look-ahead and led by the slide's servo lag;
+     path), smoothed over the look-ahead; its command comes from the slide servo's
+     model, so that the hand is there on time;
    * the sustain pedal follows the score;
 2. **solves** damped least squares IK from the current simulated state toward those
    targets, over each hand's own 19 actuated coordinates (`HandIK`):
@@ -44,17 +46,26 @@ from cantabile_core import fingering as fingering_lib
 from cantabile_core import rewards
 
 # --- Constants of the controller, each with its reason ---------------------------------
+# The plan's version: part of the fingerprint a residual is checked against, with the
+# constants below. Raise it with any change to how targets are planned or solved that the
+# constants do not show (2: a chord's place counts the keys its hand still holds, the
+# slides are commanded through the servo's model, a strike is a calibrated height and drive).
+PLAN_VERSION = 2
 # Geometry and servo figures are measured on the model; the gains and margins among them
 # (boosts, heights, depths, leads, the thumb's tuck) were then chosen by
 # scripts/tune_kinematic.py, a random search scored on all three bundled songs.
 
-HOVER_HEIGHT = 0.015  # m above a key's top; over a white key's front no black key is in the way
+HOVER_HEIGHT = 0.015  # m above the highest key top: where a resting fingertip waits
 STRIKE_DEPTH = 0.025  # m below the top: where a striking fingertip is aimed
 HOLD_DEPTH = 0.02  # m below the top: a held key's target (the finger servos are too weak to hold it from the top)
 RELEASE_LEAD = 1  # steps before the written release that the finger starts to lift
 NEAR_STEPS = 12  # a finger whose next note is within 0.6 s waits over that key
+SETTLE_STEPS = 3  # and drops to its strike's height 0.15 s before (lower, it would catch the keys as the hand moves)
 HOLD_REACH = 0.02  # m: a key is let go once the hand's place moves this far from where it was struck (the finger would drag over the keys)
-SLIDE_DELAY = 4  # steps the slide command runs ahead of the plan: a critically damped servo at 8.9 rad/s lags a ramp by 2 / 8.9 s
+# m: the slide command may overshoot the planned place by this much to bring the hand
+# there on time (the servo's model gives the command; held keys can stall a hand, and
+# the command must not then fling it when it comes free).
+SLIDE_OVERSHOOT = 0.05
 TRAVEL_STEPS = 4  # a hand leaves a chord at least this many steps (0.2 s) before the next one
 ARRIVE_EARLY = 1  # and arrives this many steps before it
 WHITE_PRESS_X = 0.035  # m, world x on a white key: in front of the black keys (their front is at +0.015)
@@ -100,11 +111,11 @@ class Stroke:
 @dataclass(frozen=True)
 class Strike:
     """How a stroke is to be struck: commanded velocity g_cmd, and the calibrated
-    (lead, drive) expected to sound at it."""
+    (height, drive) expected to sound at it."""
 
     stroke: Stroke
     target_velocity: int
-    lead: int
+    height: float
     drive: float
 
 
@@ -169,16 +180,16 @@ class StrikeCalibration:
     """Sensed MIDI velocity of a strike as a function of how it is driven, per finger:
     measured by `scripts/calibrate_strike.py`, inverted by interpolation.
 
-    A strike is (lead, drive): it starts `lead` control steps before the written onset
-    (0 or 1), and until the onset the striking finger's joint targets lead the IK
-    solution by `drive` times the finger's tracking error, q_cmd = q + drive (q - q_actual)
-    (the other joints use TRACKING_BOOST): a small drive lets the weak servo bring the
-    finger down slowly (soft), a large one drives it hard (loud). Only strikes that landed
-    in the written onset's step are kept: soft ones need the extra step of lead, loud
-    ones arrive within one."""
+    A strike is (height, drive): the finger waits `height` m above its key's top, and in
+    the written onset's step its joint targets lead the IK solution (aimed STRIKE_DEPTH
+    into the key) by `drive` times the finger's tracking error, q_cmd = q + drive
+    (q - q_actual) (the other joints use TRACKING_BOOST). The height sets most of the
+    loudness (a finger resting on the key only pushes it down, softly; one falling from
+    a few centimetres hits it), the drive the rest. Only strikes that sounded in the
+    written onset's step are kept."""
 
     velocities: List[np.ndarray]  # per finger: (n,) measured velocities, increasing
-    leads: List[np.ndarray]  # per finger: (n,) lead of each
+    heights: List[np.ndarray]  # per finger: (n,) height of each
     drives: List[np.ndarray]  # per finger: (n,) drive of each
     borrowed: Dict[int, int] = field(default_factory=dict)  # finger -> the finger whose curve it uses
 
@@ -190,24 +201,28 @@ class StrikeCalibration:
 
     @classmethod
     def from_measurements(cls, rows: Sequence[dict]) -> "StrikeCalibration":
-        """rows: {finger, lead, drive, velocity, offset}; keeps on-time strikes and, per
+        """rows: {finger, height, drive, velocity, offset}; keeps on-time strikes and, per
         finger, the monotone envelope (each louder point needs a stronger strike)."""
-        velocities, leads, drives = [], [], []
+        missing = [r for r in rows if not {"finger", "height", "drive", "velocity", "offset"} <= set(r)]
+        if missing:
+            raise ValueError(f"strike calibration row {missing[0]} lacks one of finger, height, drive, velocity, "
+                             "offset (a calibration from an older controller?); run scripts/calibrate_strike.py")
+        velocities, heights, drives = [], [], []
         borrowed = {}
         for finger in range(10):
-            mine = sorted(((r["lead"], r["drive"], r["velocity"]) for r in rows
+            mine = sorted(((r["height"], r["drive"], r["velocity"]) for r in rows
                            if r["finger"] == finger and r["offset"] == 0 and r["velocity"] > 0),
-                          key=lambda x: (-x[0], x[1]))  # lead 1 (softest) first, then by drive
+                          key=lambda x: (x[0], x[1]))  # from the lowest, softest strike
             kept, loudest = [], 0
-            for lead, drive, velocity in mine:
+            for height, drive, velocity in mine:
                 if velocity > loudest:
-                    kept.append((velocity, lead, drive))
+                    kept.append((velocity, height, drive))
                     loudest = velocity
             if not kept:
-                velocities.append(None), leads.append(None), drives.append(None)
+                velocities.append(None), heights.append(None), drives.append(None)
                 continue
-            v, l, d = (np.array(x, dtype=np.float64) for x in zip(*kept))
-            velocities.append(v), leads.append(l.astype(np.int64)), drives.append(d)
+            v, h, d = (np.array(x, dtype=np.float64) for x in zip(*kept))
+            velocities.append(v), heights.append(h), drives.append(d)
         for finger in range(10):
             if velocities[finger] is None:  # never sounded on time: use the nearest finger of its hand that did
                 hand = range(5 * (finger // 5), 5 * (finger // 5) + 5)
@@ -215,9 +230,9 @@ class StrikeCalibration:
                 if not donors:
                     raise ValueError(f"no finger of hand {finger // 5} landed a strike on time; calibration failed")
                 donor = donors[0][1]
-                velocities[finger], leads[finger], drives[finger] = velocities[donor], leads[donor], drives[donor]
+                velocities[finger], heights[finger], drives[finger] = velocities[donor], heights[donor], drives[donor]
                 borrowed[finger] = donor
-        calibration = cls(velocities, leads, drives)
+        calibration = cls(velocities, heights, drives)
         calibration.borrowed = borrowed
         return calibration
 
@@ -225,20 +240,20 @@ class StrikeCalibration:
     def load(cls, path: Path) -> "StrikeCalibration":
         return cls.from_measurements(json.loads(Path(path).read_text())["measurements"])
 
-    def strike_for(self, finger: int, velocity: float) -> Tuple[int, float]:
-        """(lead, drive) of the strike expected to sound at `velocity`."""
-        v, leads, drives = self.velocities[finger], self.leads[finger], self.drives[finger]
+    def strike_for(self, finger: int, velocity: float) -> Tuple[float, float]:
+        """(height, drive) of the strike expected to sound at `velocity`."""
+        v, heights, drives = self.velocities[finger], self.heights[finger], self.drives[finger]
         i = int(np.searchsorted(v, velocity))
         if i == 0:
-            return int(leads[0]), float(drives[0])
+            return float(heights[0]), float(drives[0])
         if i == len(v):
-            return int(leads[-1]), float(drives[-1])
+            return float(heights[-1]), float(drives[-1])
         lo, hi = i - 1, i
-        if leads[lo] == leads[hi]:
+        if heights[lo] == heights[hi]:
             w = (velocity - v[lo]) / (v[hi] - v[lo])
-            return int(leads[lo]), float(drives[lo] + w * (drives[hi] - drives[lo]))
+            return float(heights[lo]), float(drives[lo] + w * (drives[hi] - drives[lo]))
         nearest = lo if velocity - v[lo] <= v[hi] - velocity else hi
-        return int(leads[nearest]), float(drives[nearest])
+        return float(heights[nearest]), float(drives[nearest])
 
 
 CALIBRATION_PATH = Path(__file__).parent / "data" / "strike_calibration.json"
@@ -448,9 +463,10 @@ class KinematicPianist:
 
     def _plan_forearm(self, steps: int) -> np.ndarray:
         """(2, steps, 2): where each hand's forearm (tx, ty) should be at each step (after
-        HandelBot's scripted wrist path). A chord's place is the mean over its notes of
-        (key y - the finger's place y), with ty at FOREARM_TY_THUMB when the thumb plays in
-        it. The hand holds a chord's place while any of its keys is held, then glides
+        HandelBot's scripted wrist path). A chord's place is the mean of (key y - the
+        finger's place y) over the keys the hand sounds at its onset (the chord's, and those
+        it still holds: a hand holding a key cannot slide, its fingertips grip), with ty at
+        FOREARM_TY_THUMB when the thumb plays in it. The hand holds a chord's place while any of its keys is held, then glides
         (a cosine ramp) to the next chord's place, arriving ARRIVE_EARLY steps before it;
         it leaves no later than TRAVEL_STEPS before the next chord, so a held key is let go
         for a leap rather than the leap arriving late."""
@@ -464,8 +480,13 @@ class KinematicPianist:
             if not times:
                 plan[hand, :, 0], plan[hand, :, 1] = self.rest_tx[hand], FOREARM_TY
                 continue
-            places = np.array([[np.mean([self.key_points[s.key, 1] - self.press_offsets[s.finger, 1] for s in chords[o]]),
-                                FOREARM_TY_THUMB if any(s.finger % 5 == 0 for s in chords[o]) else FOREARM_TY]
+            # The keys the hand sounds at each onset: the chord's own and those it still holds.
+            sounding, held = {}, []
+            for o in times:
+                held = [s for s in held if s.release - RELEASE_LEAD > o] + chords[o]
+                sounding[o] = held
+            places = np.array([[np.mean([self.key_points[s.key, 1] - self.press_offsets[s.finger, 1] for s in sounding[o]]),
+                                FOREARM_TY_THUMB if any(s.finger % 5 == 0 for s in sounding[o]) else FOREARM_TY]
                                for o in times])
             free = [max(s.release - RELEASE_LEAD for s in chords[o]) for o in times]
             path = np.repeat(places[:1], steps, axis=0)
@@ -488,11 +509,26 @@ class KinematicPianist:
             plan[hand, :, 1] = np.clip(path[:, 1], ik.low[ik.forearm_ty], ik.high[ik.forearm_ty])
         return plan
 
-    def _slide_command(self, hand: int, t: int) -> np.ndarray:
-        """The slides' command at step t: the planned place SLIDE_DELAY steps ahead, so the
-        lagging servo is where the plan wants it on time."""
+    def _slide_command(self, hand: int, t: int, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        """The slides' command at step t: the command that, held over this step and the
+        next, brings the slides to the planned place and speed at the end of step t + 1 (a
+        one-command model predictive step on the servo's exact discrete model, which a
+        plain position command lags by 2 / 8.9 s), clipped to within SLIDE_OVERSHOOT of
+        that place."""
         plan = self._forearm_plan[hand]
-        return plan[min(t + SLIDE_DELAY, len(plan) - 1)]
+        at = lambda i: plan[min(max(i, 0), len(plan) - 1)]
+        goal = at(t + 2)
+        goal_velocity = (at(t + 3) - at(t + 1)) / (2 * C.CONTROL_TIMESTEP)
+        phi, gamma = self._slide_phi, self._slide_gamma
+        state = np.stack([position, velocity])  # (2, slides)
+        free = phi @ phi @ state  # where two steps of a zero command would leave it
+        # [x; v](t+2) = Phi^2 s + (Phi Gamma + Gamma) u for one u held over both steps:
+        # least squares over position (weight 1) and speed (weight dt).
+        g = phi @ gamma + gamma
+        w = np.array([1.0, C.CONTROL_TIMESTEP])
+        error = np.stack([goal, goal_velocity]) - free
+        u = ((w * g) @ (w[:, None] * error)) / float((w * g) @ (w * g))
+        return np.clip(u, goal - SLIDE_OVERSHOOT, goal + SLIDE_OVERSHOOT)
 
     def _slide_prediction(self, position: np.ndarray, velocity: np.ndarray, command: np.ndarray) -> np.ndarray:
         """Where the slides will be at the end of this control step: the slide servo
@@ -546,11 +582,11 @@ class KinematicPianist:
         return self._strikes[key]
 
     def _finger_target(self, finger: int, t: int, intensity: float):
-        current, upcoming, lead, drive = None, None, 0, np.nan
+        current, upcoming, height, drive = None, None, HOVER_HEIGHT, np.nan
         strike = self.next_strike(finger, t, intensity)
         if strike is not None:
-            lead, drive = strike.lead, strike.drive
-            if strike.stroke.onset - lead <= t:
+            height, drive = strike.height, strike.drive
+            if strike.stroke.onset <= t:
                 current = strike.stroke
             else:
                 upcoming = strike.stroke
@@ -562,7 +598,7 @@ class KinematicPianist:
             return point, "press", drive if t <= current.onset else np.nan
         if upcoming is not None and upcoming.onset - t <= NEAR_STEPS and not self._out_of_reach(upcoming, t):
             point = self._press_point(finger, upcoming.key)
-            point[2] += HOVER_HEIGHT
+            point[2] += height if upcoming.onset - t <= SETTLE_STEPS else max(height, HOVER_HEIGHT)
             return point, "hover", np.nan
         point = self.rest_tips[finger].copy()
         point[1] += self._hand_shift(finger, t)
@@ -586,15 +622,17 @@ class KinematicPianist:
         targets, roles, drives = self.fingertip_targets(t, intensity)
         weights = np.array([ROLE_WEIGHTS[r] for r in roles])
         action = np.zeros(self.env.action_dim, dtype=np.float64)
-        postures = []
+        postures, commands = [], []
         for hand, ik in enumerate(self.ik):
             # Closed loop on the slides: where the hand is, moved on by the part of the way to
             # its command that the slide servo covers in this step; warm start for the rest.
             q = self._solution[hand].copy()
             actual = ik.coordinates(data.qpos)
             slides = [ik.forearm_tx, ik.forearm_ty]
-            command = self._slide_command(hand, t)
-            q[slides] = self._slide_prediction(actual[slides], physics.data.qvel[self._slide_dofs[hand]], command)
+            velocity = physics.data.qvel[self._slide_dofs[hand]]
+            command = self._slide_command(hand, t, actual[slides], velocity)
+            commands.append(command)
+            q[slides] = self._slide_prediction(actual[slides], velocity, command)
             ik.set(data.qpos, q)
             posture = self._nominal[hand].copy()
             posture[[ik.forearm_tx, ik.forearm_ty]] = q[[ik.forearm_tx, ik.forearm_ty]]
@@ -618,7 +656,7 @@ class KinematicPianist:
                     boost[ik.finger_coordinates[finger]] = drive
             actual = ik.coordinates(physics.data.qpos)
             q = q + boost * (q - actual)
-            q[[ik.forearm_tx, ik.forearm_ty]] = self._slide_command(hand, t)
+            q[[ik.forearm_tx, ik.forearm_ty]] = commands[hand]
             action[ik.action_slice] = q
         t_sustain = min(t, len(self.task.targets.sustain) - 1)
         action[-1] = float(self.task.targets.sustain[t_sustain] > 0)

@@ -1,14 +1,14 @@
-"""Measures how hard each finger strikes for each strike drive, in the simulator.
+"""Measures how hard each finger strikes for each strike height and drive, in the simulator.
 
-For every finger (right thumb..little, left thumb..little) and every drive in a grid, a
-two-note song is played by the kinematic pianist: an anchor note at the start (so the
+For every finger (right thumb..little, left thumb..little) and every (height, drive) in
+a grid, a two-note song is played by the kinematic pianist: an anchor note at the start (so the
 song's trimmed start leaves the measured note a second of lead-in) and the measured
 note, a white key under that finger's place on the hand. The sensed MIDI velocity
 (Eq. 2) and the step the key crossed its threshold, relative to the written onset, are
 recorded. The result is written to cantabile_core/data/strike_calibration.json, which
 `kinematic.StrikeCalibration` inverts to choose a drive for a commanded velocity.
 
-    python scripts/calibrate_strike.py [--drives 0.05 0.1 ...] [--out PATH]
+    python scripts/calibrate_strike.py [--heights 0 0.005 ...] [--drives 0.5 1 ...] [--out PATH]
 """
 
 import argparse
@@ -25,11 +25,13 @@ from cantabile_core import kinematic, songs
 from cantabile_core.env import CantabileEnv, TaskConfig
 from cantabile_core.performance import atomic_write_bytes
 
+# m above the key top the finger waits at: resting on the key (0) the strike only pushes
+# it down (velocity ~10-20 on the probe), from 5 mm it is near 45, from 3-5 cm 60-80.
+HEIGHTS = (0.0, 0.002, 0.004, 0.007, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05)
 # Drives below 1 sound softer on the probe but land a step late in real passages, where
 # the finger is still moving when the strike begins (nocturne's onset F1 0.338 with them
 # in the calibration, 0.400 without), so the grid starts at 1.
-DRIVES = (1.0, 1.5, 2.0, 3.0, 5.0)
-LEADS = (0, 1)  # control steps the strike starts before the written onset
+DRIVES = (1.0, 2.0, 4.0)
 MEASURED_AT_S = 1.5  # s after the anchor note: the hand has settled over the key
 NOTE_S = 0.4  # s held
 
@@ -65,14 +67,15 @@ class Probe:
     def __init__(self, finger: int, pitch: int):
         self.env = CantabileEnv(probe_song(finger, pitch), TaskConfig(fingering="labels"))
         self.env.reset()
-        self.pianist = kinematic.KinematicPianist(self.env)
+        unmeasured = kinematic.StrikeCalibration([np.array([1.0])] * 10, [np.array([0.0])] * 10, [np.array([1.0])] * 10)
+        self.pianist = kinematic.KinematicPianist(self.env, calibration=unmeasured)
         self.key = pitch - 21
         self.stroke = [s for s in self.pianist.strokes if s.key == self.key][0]
 
-    def measure(self, lead: int, drive: float):
+    def measure(self, height: float, drive: float):
         """(velocity, onset offset in steps) of one strike, or (0, None) if the key never sounded."""
         self.pianist.calibration = kinematic.StrikeCalibration(
-            [np.array([1.0])] * 10, [np.array([lead])] * 10, [np.array([drive])] * 10)
+            [np.array([1.0])] * 10, [np.array([height])] * 10, [np.array([drive])] * 10)
         self.pianist.forget_strikes()
         observation = self.env.reset()
         while True:
@@ -88,6 +91,7 @@ class Probe:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--heights", type=float, nargs="+", default=list(HEIGHTS))
     parser.add_argument("--drives", type=float, nargs="+", default=list(DRIVES))
     parser.add_argument("--fingers", type=int, nargs="+", default=list(range(10)))
     parser.add_argument("--out", type=Path, default=kinematic.CALIBRATION_PATH)
@@ -99,12 +103,12 @@ def main(argv=None) -> int:
     for finger in args.fingers:
         pitch = rest_pitch(env, finger)
         probe = Probe(finger, pitch)
-        for lead in LEADS:
+        for height in sorted(args.heights):
             for drive in sorted(args.drives):
-                velocity, offset = probe.measure(lead, float(drive))
-                rows.append({"finger": finger, "pitch": pitch, "lead": lead, "drive": drive,
+                velocity, offset = probe.measure(float(height), float(drive))
+                rows.append({"finger": finger, "pitch": pitch, "height": height, "drive": drive,
                              "velocity": int(velocity), "offset": offset})
-                print(f"finger {finger} pitch {pitch} lead {lead} drive {drive:.2f}: velocity {velocity:3d} "
+                print(f"finger {finger} pitch {pitch} height {height:.3f} drive {drive:.2f}: velocity {velocity:3d} "
                       f"onset offset {offset}", flush=True)
     kinematic.StrikeCalibration.from_measurements(rows)  # refuses a calibration a finger cannot use
     data = {

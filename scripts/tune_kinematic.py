@@ -22,7 +22,7 @@ import numpy as np
 from cantabile_core import kinematic, rollout, songs
 
 SPACE = {
-    "SLIDE_DELAY": [3, 4, 5, 6],
+    "SLIDE_OVERSHOOT": [0.02, 0.05, 0.1],
     "TRAVEL_STEPS": [4, 6, 8, 10],
     "ARRIVE_EARLY": [0, 1, 2],
     "FOREARM_TY": [0.0, 0.01, 0.02, 0.03],

@@ -58,8 +58,8 @@ def test_intensity_changes_the_next_strike(one_note):
     loud = pianist.next_strike(1, 20, 1.5)
     assert soft.stroke == loud.stroke
     assert (soft.target_velocity, loud.target_velocity) == (32, 96)  # clip(round(c * 64))
-    assert (loud.lead, -loud.drive) <= (soft.lead, -soft.drive)  # a louder strike is driven harder or later
-    assert (soft.lead, soft.drive) != (loud.lead, loud.drive)
+    assert (loud.height, loud.drive) >= (soft.height, soft.drive)  # a louder strike falls from higher or harder
+    assert (soft.height, soft.drive) != (loud.height, loud.drive)
 
 
 def test_intensity_set_mid_episode_reaches_the_next_strike(one_note):
@@ -74,19 +74,26 @@ def test_intensity_set_mid_episode_reaches_the_next_strike(one_note):
 
 def test_calibration_inverts_to_the_nearest_measured_strike():
     rows = [
-        {"finger": f, "lead": lead, "drive": drive, "velocity": v, "offset": off}
+        {"finger": f, "height": height, "drive": drive, "velocity": v, "offset": off}
         for f in range(10)
-        for lead, drive, v, off in [(1, 0.0, 10, 0), (1, 1.0, 30, 0), (1, 2.0, 50, -1), (0, 2.0, 40, 0), (0, 4.0, 80, 0)]
+        for height, drive, v, off in [(0.0, 1.0, 10, 0), (0.0, 2.0, 30, 0), (0.0, 4.0, 50, -1), (0.01, 1.0, 25, 0),
+                                      (0.01, 2.0, 40, 0), (0.03, 2.0, 80, 0)]
     ]
     cal = kinematic.StrikeCalibration.from_measurements(rows)
-    assert list(cal.velocities[0]) == [10, 30, 40, 80]  # the early (offset -1) strike is dropped
-    assert cal.strike_for(0, 20) == (1, pytest.approx(0.5))
-    assert cal.strike_for(0, 60) == (0, pytest.approx(3.0))
-    assert cal.strike_for(0, 5) == (1, 0.0) and cal.strike_for(0, 127) == (0, 4.0)
+    # the early (offset -1) strike is dropped, and so is one softer than a lower strike before it
+    assert list(cal.velocities[0]) == [10, 30, 40, 80]
+    assert cal.strike_for(0, 20) == (0.0, pytest.approx(1.5))  # between two strikes from one height
+    assert cal.strike_for(0, 65) == (0.03, 2.0)  # else the nearest
+    assert cal.strike_for(0, 5) == (0.0, 1.0) and cal.strike_for(0, 127) == (0.03, 2.0)
+
+
+def test_an_old_calibration_is_refused_with_the_fix():
+    with pytest.raises(ValueError, match="calibrate_strike"):
+        kinematic.StrikeCalibration.from_measurements([{"finger": 0, "lead": 0, "drive": 1.0, "velocity": 40, "offset": 0}])
 
 
 def test_calibration_borrows_for_a_finger_that_never_sounded():
-    rows = [{"finger": f, "lead": 0, "drive": 1.0, "velocity": 40, "offset": 0 if f != 0 else None} for f in range(10)]
+    rows = [{"finger": f, "height": 0.01, "drive": 1.0, "velocity": 40, "offset": 0 if f != 0 else None} for f in range(10)]
     cal = kinematic.StrikeCalibration.from_measurements(rows)
     assert cal.borrowed == {0: 1}
 
@@ -106,6 +113,54 @@ def test_discovered_fingering_gives_every_note_a_finger_of_the_right_hand():
     lowest = min(pianist.strokes, key=lambda s: s.key)
     highest = max(pianist.strokes, key=lambda s: s.key)
     assert lowest.finger >= 5 and highest.finger < 5
+
+
+def test_a_score_with_p_and_f_passages_is_played_softer_and_louder():
+    from cantabile_core import metrics
+
+    # Eight notes p (velocity 30), then eight f (95), for the right hand's index to ring finger.
+    notes, t = [(36, 0.0, 0.2, 50, 9)], 1.0
+    for velocity in (30, 95):
+        for pitch, finger in [(72, 1), (74, 2), (76, 3), (74, 2)] * 2:
+            notes.append((pitch, t, t + 0.3, velocity, finger))
+            t += 0.4
+        t += 0.4
+    env = CantabileEnv(tiny_song(notes), TaskConfig())
+    result = rollout.rollout(env, rollout.untrained_policy("kinematic", env))
+    reference = metrics.onsets_of(metrics.notes_of(result.reference_midi()))
+    performance = metrics.onsets_of(metrics.notes_of(result.performance_midi()))
+    pairs = metrics.match_onsets(reference, performance)
+    soft = [v for g, v in pairs if g == 30]
+    loud = [v for g, v in pairs if g == 95]
+    assert len(soft) >= 4 and len(loud) >= 4, pairs
+    assert np.mean(loud) - np.mean(soft) >= 25, (soft, loud)  # the criterion
+
+
+def test_a_chord_place_counts_the_keys_its_hand_still_holds():
+    # The right little finger holds C6 (key 63) from 1 s, a stretch; the index adds D5 (key 53) at 1.5 s.
+    song = tiny_song([(36, 0.0, 0.2, 50, 9), (84, 1.0, 2.5, 64, 4), (74, 1.5, 2.5, 64, 1)])
+    env = CantabileEnv(song, TaskConfig())
+    env.reset()
+    pianist = kinematic.KinematicPianist(env)
+    held, added = sorted((s for s in pianist.strokes if s.finger < 5), key=lambda s: s.onset)
+    shift = lambda strokes: np.mean([pianist.key_points[s.key, 1] - pianist.press_offsets[s.finger, 1] for s in strokes])
+    tx = lambda shift: pianist.rest_tx[0] + pianist.tx_sign[0] * shift
+    plan = pianist._forearm_plan[0, :, 0]
+    assert plan[added.onset] == pytest.approx(tx(shift([held, added])))  # not where the added key alone would put it
+    assert abs(tx(shift([added])) - plan[added.onset]) > 0.005
+
+
+def test_the_failure_breakdown_accounts_for_every_note():
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import diagnose_kinematic
+
+    d = diagnose_kinematic.diagnose("twinkle")
+    assert sum(d["notes"].values()) == d["strokes"] == 34
+    assert d["notes"][("on time", "")] == d["metrics"]["matched_onsets"]
+    assert sum(d["extra"].values()) <= d["metrics"]["executed_onsets"] - d["metrics"]["matched_onsets"]
+    assert "written notes 34" in diagnose_kinematic.report(d)
 
 
 @pytest.mark.slow

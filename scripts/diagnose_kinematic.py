@@ -1,0 +1,130 @@
+"""Where the kinematic pianist loses its notes: one rollout per song, every failure counted by cause.
+
+For each written note (stroke) it reports whether the key sounded in the written step,
+within two steps of it, or not at all, and for the misses the likeliest cause, judged at
+the written onset:
+
+* `thumb on black key`: the fingering gives a black key to a thumb (this hand's thumb
+  reaches below a key top only near the white keys' front);
+* `hand not in place`: the hand's slide (forearm_tx) is more than 1 cm from its plan;
+* `fingertip off key`: the hand is in place but the fingertip is more than 8 mm across the
+  keys from its key;
+* `other`: in place and over the key, and still not sounded in time (depth, speed).
+
+Then every sounded onset that matches no written one, by cause: a re-strike of a key
+while it is held, a key struck by a finger that is striking or holding its own (a
+neighbour hit), or by a finger at rest. Last, the steps in which the two forearms are
+in contact (MuJoCo contact distance below zero), which stops a hand short of its place.
+
+    python scripts/diagnose_kinematic.py [--songs twinkle nocturne clair_de_lune] [--fingering auto|labels|ot]
+"""
+
+import argparse
+import collections
+import sys
+from typing import Dict
+
+import numpy as np
+
+from cantabile_core import constants as C
+from cantabile_core import kinematic, rollout, songs
+
+PLACE_TOLERANCE = 0.01  # m
+TIP_TOLERANCE = 0.008  # m, a third of a white key's width
+
+
+def diagnose(name: str, fingering: str = "auto") -> Dict[str, object]:
+    env, _ = rollout.build_policy("zero", songs.load(name))
+    env.reset()
+    pianist = kinematic.KinematicPianist(env, fingering=fingering)
+    model = env.physics.model
+    forearms = {model.body("rh_shadow_hand/rh_forearm").id, model.body("lh_shadow_hand/lh_forearm").id}
+    tips, slides, contact = [], [], []
+
+    def on_step(env, result):
+        physics = env.physics
+        tips.append(np.concatenate([physics.bind(h.fingertip_sites).xpos
+                                    for h in (env.task.right_hand, env.task.left_hand)]).copy())
+        slides.append([ik.coordinates(physics.data.qpos)[ik.forearm_tx] for ik in pianist.ik])
+        data = physics.data
+        contact.append(any({model.geom_bodyid[data.contact[i].geom1], model.geom_bodyid[data.contact[i].geom2]} == forearms
+                           and data.contact[i].dist < 0 for i in range(data.ncon)))
+
+    result = rollout.rollout(env, pianist, on_step=on_step)
+    metrics = result.metrics(with_audio=False)
+    tips, slides = np.array(tips), np.array(slides)
+    sounded = [(int(np.floor(time / C.CONTROL_TIMESTEP + 1e-9)), key) for _, key, _, time in env.task.performance.onsets]
+    by_key = collections.defaultdict(list)
+    for step, key in sounded:
+        by_key[key].append(step)
+
+    notes = collections.Counter()
+    matched = set()
+    for stroke in pianist.strokes:
+        offsets = [step - stroke.onset for step in by_key[stroke.key]]
+        offset = min(offsets, key=abs, default=None)
+        t = min(stroke.onset, len(tips) - 1)
+        hand = stroke.finger // 5
+        if offset == 0:
+            outcome = "on time"
+        elif offset is not None and abs(offset) <= 2:
+            outcome = "within 2 steps"
+        else:
+            outcome = "missed"
+        if offset is not None and abs(offset) <= 2:
+            matched.add((stroke.onset + offset, stroke.key))
+        if outcome == "on time":
+            notes[(outcome, "")] += 1
+            continue
+        point = pianist._press_point(stroke.finger, stroke.key)
+        if stroke.finger % 5 == 0 and pianist.key_is_black[stroke.key]:
+            cause = "thumb on black key"
+        elif abs(slides[t, hand] - pianist._forearm_plan[hand, t, 0]) > PLACE_TOLERANCE:
+            cause = "hand not in place"
+        elif abs(tips[t, stroke.finger, 1] - point[1]) > TIP_TOLERANCE:
+            cause = "fingertip off key"
+        else:
+            cause = "other"
+        notes[(outcome, cause)] += 1
+
+    extra = collections.Counter()
+    for step, key in sounded:
+        if (step, key) in matched:
+            continue
+        if any(s.key == key and s.onset < step < s.release + 2 for s in pianist.strokes):
+            extra["re-strike while held"] += 1
+            continue
+        finger = int(np.argmin(np.abs(tips[min(step, len(tips) - 1), :, 1] - pianist.key_points[key, 1])))
+        busy = any(s.finger == finger and s.onset - 3 <= step <= s.release for s in pianist.strokes)
+        extra["neighbour of a striking or holding finger" if busy else "a resting finger"] += 1
+    return {"song": name, "fingering": pianist.fingering_mode, "metrics": metrics, "notes": notes,
+            "extra": extra, "contact_steps": int(np.sum(contact)), "steps": len(contact),
+            "strokes": len(pianist.strokes)}
+
+
+def report(d: Dict[str, object]) -> str:
+    m = d["metrics"]
+    lines = [f"## {d['song']} (fingering {d['fingering']}): Note F1 {m['note_f1']:.3f}, Onset F1 {m['onset_f1']:.3f}, "
+             f"Velocity F1 {m['velocity_f1']:.3f}",
+             f"written notes {d['strokes']}:"]
+    for (outcome, cause), n in sorted(d["notes"].items()):
+        lines.append(f"  {outcome:15s} {cause:20s} {n}")
+    lines.append(f"sounded onsets matching no written note {sum(d['extra'].values())} (of {m['executed_onsets']}):")
+    for cause, n in d["extra"].most_common():
+        lines.append(f"  {cause:42s} {n}")
+    lines.append(f"forearms in contact in {d['contact_steps']} of {d['steps']} steps")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--songs", nargs="+", default=list(songs.BUNDLED))
+    parser.add_argument("--fingering", default="auto", choices=("auto", "labels", "ot"))
+    args = parser.parse_args(argv)
+    for name in args.songs:
+        print(report(diagnose(name, args.fingering)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
