@@ -9,6 +9,8 @@ A base policy that needs no training. At every 50 ms control step it
    * at the written onset it is driven through the key, with a strike (that height,
      and how hard its servo is driven) chosen for the commanded velocity
      g_cmd = clip(round(c g), 1, 127) (`StrikeCalibration`);
+   * a finger not over its key when the note is due holds the strike back (it would
+     sound the neighbouring key instead);
    * a finger holding a key keeps it at `HOLD_DEPTH` until the written release;
    * every other fingertip rests above the keys under its place on the hand;
    * each hand's slide along the keyboard (`forearm_tx`) follows the mean of its
@@ -60,6 +62,10 @@ STRIKE_DEPTH = 0.025  # m below the top: where a striking fingertip is aimed
 HOLD_DEPTH = 0.02  # m below the top: a held key's target (the finger servos are too weak to hold it from the top)
 RELEASE_LEAD = 1  # steps before the written release that the finger starts to lift
 NEAR_STEPS = 12  # a finger whose next note is within 0.6 s waits over that key
+# m across the keys: a finger further than this from its key's centre line when its note
+# is due does not strike it (it would sound the neighbour, a wrong note, and the right one
+# late); a white key is 23.5 mm wide.
+STRIKE_ALIGN = 0.0125
 SETTLE_STEPS = 3  # and drops to its strike's height 0.15 s before (lower, it would catch the keys as the hand moves)
 HOLD_REACH = 0.02  # m: a key is let go once the hand's place moves this far from where it was struck (the finger would drag over the keys)
 # m: the slide command may overshoot the planned place by this much to bring the hand
@@ -403,8 +409,9 @@ class KinematicPianist:
         self.reset()
 
     def reset(self) -> None:
-        """Forgets the warm start (call at the start of an episode)."""
+        """Forgets the warm start and the strikes held back (call at the start of an episode)."""
         self._solution = [q.copy() for q in self._nominal]
+        self._held_back: set = set()  # (finger, onset) of strokes not struck: the finger was off its key
 
     @staticmethod
     def _nominal_posture(ik: "HandIK") -> np.ndarray:
@@ -538,13 +545,15 @@ class KinematicPianist:
 
     # Planning one step.
 
-    def fingertip_targets(self, t: int, intensity: float):
+    def fingertip_targets(self, t: int, intensity: float, tips: Optional[np.ndarray] = None):
         """(10, 3) fingertip targets, their roles, and each striking finger's drive (NaN
-        for a finger not striking) for the action applied during step t."""
+        for a finger not striking) for the action applied during step t; `tips`, the
+        fingertips' present positions (10, 3), lets a strike be held back (STRIKE_ALIGN)."""
         targets, drives = np.zeros((10, 3)), np.full(10, np.nan)
         roles = []
         for finger in range(10):
-            targets[finger], role, drives[finger] = self._finger_target(finger, t, intensity)
+            tip = None if tips is None else tips[finger]
+            targets[finger], role, drives[finger] = self._finger_target(finger, t, intensity, tip)
             roles.append(role)
         return targets, roles, drives
 
@@ -581,7 +590,7 @@ class KinematicPianist:
             self._strikes[key] = Strike(strokes[i], g, *self.calibration.strike_for(finger, g))
         return self._strikes[key]
 
-    def _finger_target(self, finger: int, t: int, intensity: float):
+    def _finger_target(self, finger: int, t: int, intensity: float, tip: Optional[np.ndarray] = None):
         current, upcoming, height, drive = None, None, HOVER_HEIGHT, np.nan
         strike = self.next_strike(finger, t, intensity)
         if strike is not None:
@@ -592,6 +601,13 @@ class KinematicPianist:
                 upcoming = strike.stroke
         if current is not None and t > current.onset and self._out_of_reach(current, t):
             current = None  # the hand has moved on to its next chord: let the key go
+        if current is not None and t == current.onset and tip is not None:
+            if abs(tip[1] - self.key_points[current.key, 1]) > STRIKE_ALIGN:
+                self._held_back.add((finger, current.onset))
+        if current is not None and (finger, current.onset) in self._held_back:
+            point = self._press_point(finger, current.key)  # wait over the key, silent, until the note is over
+            point[2] += max(height, HOVER_HEIGHT)
+            return point, "hover", np.nan
         if current is not None:
             point = self._press_point(finger, current.key)
             point[2] -= STRIKE_DEPTH if t <= current.onset else HOLD_DEPTH
@@ -619,7 +635,8 @@ class KinematicPianist:
         physics = self.env.physics
         data = self._data
         data.qpos[:] = physics.data.qpos
-        targets, roles, drives = self.fingertip_targets(t, intensity)
+        tips = np.concatenate([physics.data.site_xpos[ik.site_ids] for ik in self.ik])
+        targets, roles, drives = self.fingertip_targets(t, intensity, tips)
         weights = np.array([ROLE_WEIGHTS[r] for r in roles])
         action = np.zeros(self.env.action_dim, dtype=np.float64)
         postures, commands = [], []
