@@ -164,6 +164,7 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
         self._r_vel = 0.0
         self._r_onset = 0.0
         self._pressed: Dict[int, int] = {}
+        self._step_onsets: List[Tuple[int, int]] = []
         self._step_targets: Dict[int, int] = {}
         self._performance = Performance()
         self._velocity_goal = np.zeros((self._config.n_vel_lookahead + 1) * C.NUM_KEYS)
@@ -189,6 +190,7 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
         super().after_step(physics, random_state)
         onsets, releases = self._sensor.drain()
         self._pressed = {}
+        self._step_onsets = [(event.key, event.velocity) for event in onsets]
         for event in onsets:
             self._pressed.setdefault(event.key, event.velocity)  # first strike in the step counts
             self._performance.onsets.append((t, event.key, event.velocity, event.time))
@@ -246,8 +248,16 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
 
     @property
     def step_events(self) -> Tuple[Dict[int, int], Dict[int, int]]:
-        """(pressed key -> realised velocity, score onset key -> target) of the last step."""
+        """(pressed key -> realised velocity, score onset key -> target) of the last step.
+        A key struck twice in one step counts once here (its first strike), as the rewards
+        and the onset matching count it; `step_onsets` has every strike."""
         return self._pressed, self._step_targets
+
+    @property
+    def step_onsets(self) -> List[Tuple[int, int]]:
+        """Every (key, realised velocity) sensed in the last step, in the order struck: what
+        the performance records and the listener hears, re-strikes of a bouncing key included."""
+        return self._step_onsets
 
     @property
     def event_terms(self) -> Dict[str, float]:

@@ -188,9 +188,11 @@ class LiveSession:
             result = self.env.step(self.policy(self.obs))
             self.obs = result.observation
             t = self.step - 1
-            pressed, targets = self.env.task.step_events
-            for key, velocity in pressed.items():
-                target = targets.get(key)
+            _, targets = self.env.task.step_events
+            struck = set()
+            for key, velocity in self.env.task.step_onsets:  # every strike, as the performance records it
+                target = targets.get(key) if key not in struck else None  # a re-strike in the step matches nothing
+                struck.add(key)
                 kind = classify(velocity, target, offset=None if target is not None else self._offset(t, key))
                 self.onsets.append(Onset(t, key, velocity, target, kind))
                 if self.scene is not None:
