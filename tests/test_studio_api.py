@@ -1,11 +1,13 @@
 """The studio's API against a real studio (real simulation, real viser server): every bad input."""
 
+import collections
 import io
 import json
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -13,8 +15,11 @@ import pretty_midi
 import pytest
 from fastapi.testclient import TestClient
 
+from cantabile_core import rollout, songs
 from studio.jobs import JobError, JobManager
+from studio.library import Library
 from studio.server import Studio, create_app
+from studio.session import LiveSession
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -344,13 +349,6 @@ def test_video_export_input_is_checked(client):
 def test_the_live_performance_shows_every_strike_the_rollout_records():
     # Twinkle at c = 1.5 strikes one key twice within a control step (a bounce): the
     # studio's roll lists both, as the performance (and so the MIDI export) does.
-    import collections
-    import tempfile
-
-    from cantabile_core import rollout, songs
-    from studio.library import Library
-    from studio.session import LiveSession
-
     song = songs.load("twinkle")
     env, play = rollout.build_policy("kinematic", song, 1.5)
     recorded = [(step, key, velocity) for step, key, velocity, _ in rollout.rollout(env, play).performance.onsets]
