@@ -473,8 +473,9 @@ class KinematicPianist:
         HandelBot's scripted wrist path). A chord's place is the mean of (key y - the
         finger's place y) over the keys the hand sounds at its onset (the chord's, and those
         it still holds: a hand holding a key cannot slide, its fingertips grip), with ty at
-        FOREARM_TY_THUMB when the thumb plays in it. The hand holds a chord's place while any of its keys is held, then glides
-        (a cosine ramp) to the next chord's place, arriving ARRIVE_EARLY steps before it;
+        FOREARM_TY_THUMB when the thumb plays in it. The hand holds a chord's place while
+        any of its keys is held, then glides (a cosine ramp) to the next chord's place,
+        arriving ARRIVE_EARLY steps before it;
         it leaves no later than TRAVEL_STEPS before the next chord, so a held key is let go
         for a leap rather than the leap arriving late."""
         plan = np.zeros((2, steps, 2))

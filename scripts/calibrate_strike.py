@@ -61,21 +61,24 @@ def rest_pitch(env: CantabileEnv, finger: int) -> int:
     return best + 21
 
 
+def one_strike(height: float, drive: float) -> kinematic.StrikeCalibration:
+    """A calibration that strikes every note the same way: the strike under measurement."""
+    return kinematic.StrikeCalibration([np.array([1.0])] * 10, [np.array([height])] * 10, [np.array([drive])] * 10)
+
+
 class Probe:
     """One finger's probe song, its environment and a pianist, reused for every strike."""
 
     def __init__(self, finger: int, pitch: int):
         self.env = CantabileEnv(probe_song(finger, pitch), TaskConfig(fingering="labels"))
         self.env.reset()
-        unmeasured = kinematic.StrikeCalibration([np.array([1.0])] * 10, [np.array([0.0])] * 10, [np.array([1.0])] * 10)
-        self.pianist = kinematic.KinematicPianist(self.env, calibration=unmeasured)
+        self.pianist = kinematic.KinematicPianist(self.env, calibration=one_strike(0.0, 1.0))
         self.key = pitch - 21
         self.stroke = [s for s in self.pianist.strokes if s.key == self.key][0]
 
     def measure(self, height: float, drive: float):
         """(velocity, onset offset in steps) of one strike, or (0, None) if the key never sounded."""
-        self.pianist.calibration = kinematic.StrikeCalibration(
-            [np.array([1.0])] * 10, [np.array([height])] * 10, [np.array([drive])] * 10)
+        self.pianist.calibration = one_strike(height, drive)
         self.pianist.forget_strikes()
         observation = self.env.reset()
         while True:

@@ -26,7 +26,6 @@ from typing import Dict
 
 import numpy as np
 
-from cantabile_core import constants as C
 from cantabile_core import kinematic, rollout, songs
 
 PLACE_TOLERANCE = 0.01  # m
@@ -53,7 +52,7 @@ def diagnose(name: str, fingering: str = "auto") -> Dict[str, object]:
     result = rollout.rollout(env, pianist, on_step=on_step)
     metrics = result.metrics(with_audio=False)
     tips, slides = np.array(tips), np.array(slides)
-    sounded = [(int(np.floor(time / C.CONTROL_TIMESTEP + 1e-9)), key) for _, key, _, time in env.task.performance.onsets]
+    sounded = [(step, key) for step, key, _, _ in env.task.performance.onsets]
     by_key = collections.defaultdict(list)
     for step, key in sounded:
         by_key[key].append(step)
