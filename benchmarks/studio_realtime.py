@@ -3,8 +3,10 @@ latency of a control request.
 
 Starts a real studio (simulation + policy + viser scene + the FastAPI app under uvicorn)
 in this process. Each viewer, in a child process, is what an open page costs: a viser
-websocket client draining every scene message, and the page's polls (/api/state every
-300 ms, /api/roll increments every 250 ms). Measures, per viewer count:
+websocket client draining every scene message, and the page's own feed: the pushed
+stream (/api/stream, as the page reads it) or, with `--feed poll`, the polls the page
+falls back to (/api/state every 300 ms, /api/roll increments every 250 ms). Measures,
+per viewer count:
 
   paced RTF          simulated seconds per wall second at playback speed 1.0 (1.0 = real time)
   control p95        the 95th percentile of POST /api/intensity round trips, one every 0.5 s
@@ -12,7 +14,7 @@ websocket client draining every scene message, and the page's polls (/api/state 
 and, at speed 1.0, the delay from an intensity change to the first control step that
 uses it (in steps and milliseconds).
 
-    python benchmarks/studio_realtime.py [--song clair_de_lune] [--seconds 10] [--viewers 1 4 8]
+    python benchmarks/studio_realtime.py [--song clair_de_lune] [--seconds 10] [--viewers 1 4 8] [--feed stream|poll]
 """
 
 import argparse
@@ -28,11 +30,11 @@ from studio.server import Studio
 from studio.session import MAX_SPEED
 
 
-def _viewer_process(http_port: int, viser_port: int, n: int, seconds: float, conn) -> None:
+def _viewer_process(http_port: int, viser_port: int, n: int, seconds: float, feed: str, conn) -> None:
     """In a child process (so the clients do not compete for the studio's GIL): n viewers,
-    each a viser websocket client draining every message plus the page's polls (state
-    every 300 ms, roll increments every 250 ms), and one control client changing the
-    intensity every 0.5 s whose request latencies are sent back."""
+    each a viser websocket client draining every message plus the page's feed (`feed`:
+    the pushed stream, or the polls), and one control client changing the intensity every
+    0.5 s whose request latencies are sent back."""
     import msgspec
     import httpx
     import viser
@@ -40,6 +42,7 @@ def _viewer_process(http_port: int, viser_port: int, n: int, seconds: float, con
 
     base = f"http://127.0.0.1:{http_port}"
     received = [0] * n
+    pushed = [0] * n
     latencies = []
 
     async def scene(i: int, stop: asyncio.Event):
@@ -79,6 +82,13 @@ def _viewer_process(http_port: int, viser_port: int, n: int, seconds: float, con
 
         await asyncio.gather(state(), roll())
 
+    async def stream(client, i: int, stop: asyncio.Event):
+        async with client.stream("GET", f"{base}/api/stream") as response:
+            async for chunk in response.aiter_bytes():
+                pushed[i] += len(chunk)
+                if stop.is_set():
+                    break
+
     async def control(client, stop: asyncio.Event):
         i = 0
         while not stop.is_set():
@@ -92,7 +102,10 @@ def _viewer_process(http_port: int, viser_port: int, n: int, seconds: float, con
         stop = asyncio.Event()
         async with httpx.AsyncClient(timeout=30) as client:
             tasks = [asyncio.create_task(scene(i, stop)) for i in range(n)]
-            tasks += [asyncio.create_task(polls(client, stop)) for _ in range(n)]
+            if feed == "stream":
+                tasks += [asyncio.create_task(stream(client, i, stop)) for i in range(n)]
+            else:
+                tasks += [asyncio.create_task(polls(client, stop)) for _ in range(n)]
             await asyncio.sleep(2.0)  # connect and receive the initial scene
             conn.send("ready")
             tasks.append(asyncio.create_task(control(client, stop)))
@@ -101,18 +114,18 @@ def _viewer_process(http_port: int, viser_port: int, n: int, seconds: float, con
             await asyncio.gather(*tasks, return_exceptions=True)
 
     asyncio.run(main())
-    conn.send({"received": received, "latencies": latencies})
+    conn.send({"received": received, "pushed": pushed, "latencies": latencies})
 
 
 class Viewers:
     """n viewers in a child process (see `_viewer_process`); `result()` after `seconds`."""
 
-    def __init__(self, http_port: int, viser_port: int, n: int, seconds: float):
+    def __init__(self, http_port: int, viser_port: int, n: int, seconds: float, feed: str):
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_viewer_process, args=(http_port, viser_port, n, seconds, child), daemon=True)
+        self._proc = ctx.Process(target=_viewer_process, args=(http_port, viser_port, n, seconds, feed, child), daemon=True)
         self._proc.start()
         assert self._conn.recv() == "ready"
 
@@ -169,21 +182,24 @@ def main() -> None:
     parser.add_argument("--song", default="clair_de_lune")
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--viewers", type=int, nargs="+", default=[1, 4, 8])
+    parser.add_argument("--feed", choices=("stream", "poll"), default="stream",
+                        help="what each page reads: the pushed stream (the page's way) or the fallback polls")
     args = parser.parse_args()
     studio = Studio(args.song, Path(tempfile.mkdtemp()), autoplay=True)
     port = serve(studio)
     cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?")
-    print(f"song {args.song}, policy {studio.session.policy_entry.label}; CPU {cpu}")
+    print(f"song {args.song}, policy {studio.session.policy_entry.label}, viewers' feed: {args.feed}; CPU {cpu}")
     try:
         baseline = measure(studio, 1.0, args.seconds)
         print(f"0 viewers (baseline): paced RTF {baseline:4.2f}x, capacity RTF {measure(studio, MAX_SPEED, args.seconds):5.2f}x")
         for n in args.viewers:
-            viewers = Viewers(port, studio.viser.get_port(), n, args.seconds)
+            viewers = Viewers(port, studio.viser.get_port(), n, args.seconds, args.feed)
             paced = measure(studio, 1.0, args.seconds)
             out = viewers.result()
             p95 = 1000 * float(np.percentile(out["latencies"], 95)) if out["latencies"] else float("nan")
             print(f"{n} viewer(s): paced RTF {paced:4.2f}x ({paced / baseline:.2f} of the baseline), "
-                  f"control request p95 {p95:.0f} ms, {min(out['received']) / 1e6:.1f} MB of scene to the slowest")
+                  f"control request p95 {p95:.0f} ms, {min(out['received']) / 1e6:.1f} MB of scene to the slowest"
+                  + (f", {min(out['pushed']) / 1e3:.0f} kB pushed" if args.feed == "stream" else ""))
         lag_steps, lag_ms = slider_latency(studio)
         print(f"intensity change -> first control step using it: {max(lag_steps)} step(s) at most "
               f"(median {np.median(lag_steps):.0f}), {np.median(lag_ms):.0f} ms median, {max(lag_ms):.0f} ms max "

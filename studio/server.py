@@ -8,6 +8,8 @@ server streams the 3D scene on the next free port; the page embeds it. Binds to
 """
 
 import argparse
+import asyncio
+import json
 import os
 import secrets
 import shutil
@@ -20,7 +22,7 @@ from typing import Optional
 from fastapi import FastAPI, File, HTTPException, Request, UploadFile
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from pydantic import BaseModel
 
 from cantabile_core import audio, checkpoints, performance as perf_io, songs
@@ -39,6 +41,8 @@ import web_assets
 WEB_ASSETS = Path(web_assets.__file__).resolve().parent
 ASSET_SUFFIXES = (".html", ".js", ".css")
 DEFAULT_DATA_DIR = Path.home() / ".cantabile" / "studio"
+STREAM_PERIOD_S = 0.1  # how often /api/stream looks for news: two control steps at 1x
+STREAM_RETRY_MS = 1000  # how soon a browser reconnects a dropped stream
 
 
 class Studio:
@@ -234,17 +238,19 @@ def create_app(studio: Studio, port: int = 8080, allow_hosts=(), token: Optional
             bad(f"no asset {name!r}", 404)
         return FileResponse(allowed[name])
 
-    @app.get("/api/state")
-    def state():
+    def live_state() -> dict:
+        """What changes as the song plays: step, flags, c, running totals."""
         s = studio.session
-        return {**s.state(), "totals": s.totals(), "viser_port": studio.viser.get_port(), "speeds": SPEEDS,
-                "methods": METHODS, "songs": studio.library.song_names(),
-                "policies": studio.library.as_dicts(s.song.name)}
+        return {**s.state(), "totals": s.totals()}
 
-    @app.get("/api/roll")
-    def roll(since: int = 0, generation: int = -1, notes_version: int = -1):
-        """Increments: the onsets after `since`, and the score notes only when their targets
-        changed since `notes_version` (a long song's notes are sent once, not every poll)."""
+    def catalog() -> dict:
+        """What changes only when the library or the song does: songs, policies, choices."""
+        return {"viser_port": studio.viser.get_port(), "speeds": SPEEDS, "methods": METHODS,
+                "songs": studio.library.song_names(), "policies": studio.library.as_dicts(studio.session.song.name)}
+
+    def roll_increment(since: int, generation: int, notes_version: int) -> dict:
+        """The onsets after `since`, and the score notes only when their targets changed
+        since `notes_version` (a long song's notes are sent once, not every time)."""
         s = studio.session
         if generation != s.generation:
             since, notes_version = 0, -1
@@ -253,6 +259,48 @@ def create_app(studio: Studio, port: int = 8080, allow_hosts=(), token: Optional
         return {"generation": s.generation, "step": s.step, "steps": s.env.steps_per_episode, "intensity": s.intensity,
                 "notes_version": version, "notes": notes if notes_version != version else None,
                 "onsets": s.onsets_since(max(since, 0)), "since": max(since, 0)}
+
+    @app.get("/api/state")
+    def state():
+        return {**live_state(), **catalog()}
+
+    @app.get("/api/roll")
+    def roll(since: int = 0, generation: int = -1, notes_version: int = -1):
+        return roll_increment(since, generation, notes_version)
+
+    @app.get("/api/stream")
+    async def stream(request: Request):
+        """Server-Sent Events: the page's view of the performance, pushed. Every
+        STREAM_PERIOD_S it sends what changed since its last message: `state` (step,
+        totals), `catalog` (songs, policies) and `roll` (new onsets, and the score notes when
+        their targets changed). Each viewer reads the session's cached figures from a worker
+        thread; the simulation thread never waits for a viewer, and a slow viewer only
+        receives fewer, larger increments."""
+
+        def increments(sent: dict) -> list:
+            events = []
+            for name, payload in (("catalog", catalog()), ("state", live_state())):
+                text = json.dumps(payload)
+                if text != sent.get(name):
+                    sent[name] = text
+                    events.append((name, text))
+            r = roll_increment(sent["since"], sent["generation"], sent["notes_version"])
+            if r["generation"] != sent["generation"] or r["onsets"] or r["notes"] is not None:
+                sent["since"] = r["since"] + len(r["onsets"])
+                sent["generation"], sent["notes_version"] = r["generation"], r["notes_version"]
+                events.append(("roll", json.dumps(r)))
+            return events
+
+        async def events():
+            sent = {"since": 0, "generation": -1, "notes_version": -1}
+            yield f"retry: {STREAM_RETRY_MS}\n\n"
+            while not await request.is_disconnected():
+                for name, text in await run_in_threadpool(increments, sent):
+                    yield f"event: {name}\ndata: {text}\n\n"
+                await asyncio.sleep(STREAM_PERIOD_S)
+
+        return StreamingResponse(events(), media_type="text/event-stream",
+                                 headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
     @app.post("/api/intensity")
     def intensity(body: IntensityBody):

@@ -8,17 +8,20 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 import pretty_midi
 import pytest
+import httpx
+import uvicorn
 from fastapi.testclient import TestClient
 
 from cantabile_core import rollout, songs
 from studio.jobs import JobError, JobManager
 from studio.library import Library
-from studio.server import Studio, create_app
+from studio.server import Studio, create_app, free_port
 from studio.session import LiveSession
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -363,3 +366,48 @@ def test_the_live_performance_shows_every_strike_the_rollout_records():
         assert [(o.step, o.key, o.velocity) for o in session.onsets] == recorded
     finally:
         session.close()
+
+
+def test_the_stream_pushes_state_and_every_onset_once(studio):
+    # A real server (uvicorn), as the page's EventSource reads it: state as it changes and
+    # the roll as increments that, put together, are exactly the session's onsets.
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(create_app(studio, port), host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    wait_for(lambda: server.started, 30, "uvicorn to start")
+    try:
+        studio.session.restart()
+        events = collections.defaultdict(list)
+        with httpx.stream("GET", f"http://127.0.0.1:{port}/api/stream", timeout=30) as response:
+            assert response.headers["content-type"].startswith("text/event-stream")
+            name = None
+            for line in response.iter_lines():
+                if line.startswith("event: "):
+                    name = line[len("event: "):]
+                elif line.startswith("data: "):
+                    events[name].append(json.loads(line[len("data: "):]))
+                if len(events["state"]) >= 25:
+                    break
+        assert events["catalog"][0]["songs"] and events["catalog"][0]["policies"]
+        steps = [s["step"] for s in events["state"]]
+        assert steps == sorted(steps) and steps[-1] > steps[0]  # playing, pushed as it goes
+        assert "note_f1" in events["state"][-1]["totals"]
+        rolls = [r for r in events["roll"] if r["generation"] == studio.session.generation]
+        assert rolls[0]["notes"] and rolls[0]["since"] == 0
+        onsets = []
+        for r in rolls:
+            assert r["since"] == len(onsets)  # each increment starts where the last ended
+            onsets += r["onsets"]
+        assert onsets and onsets == studio.session.onsets_since(0)[:len(onsets)]
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+
+
+def wait_for(condition, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.05)

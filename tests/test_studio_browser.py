@@ -425,6 +425,13 @@ def test_page_loads_and_scene_draws(page, studio, artifacts_dir):
     assert step1 > step0
     assert changed > 0.001, "the 3D scene did not change while the performance played"
     assert progress_step(page) > 0
+    # The page follows the pushed stream: its numbers move with no polling of the API.
+    assert page.evaluate("view.streaming") is True
+    polls = []
+    page.on("request", lambda r: polls.append(r.url) if "/api/state" in r.url or "/api/roll" in r.url else None)
+    before = progress_step(page)
+    time.sleep(2)
+    assert progress_step(page) > before and not polls, f"the page polled: {polls[:3]}"
     assert not page.errors, f"JavaScript errors on the page: {page.errors}"
 
 

@@ -1,4 +1,4 @@
-// Cantabile Studio page: polls the studio's API, draws the velocity piano roll, the
+// Cantabile Studio page: follows the studio's pushed stream (or polls its API), draws the velocity piano roll, the
 // loudness strip and the job curves, and sends the controls. The 3D scene is viser's
 // own page in the iframe.
 "use strict";
@@ -49,22 +49,40 @@ function fillSelect(select, items, value) {
 async function refreshState() {
   const asked = performance.now();
   const s = await api("/api/state");
-  const first = view.state === null;
-  view.state = s;
+  applyCatalog(s);
+  applyState(s, asked);
+}
+
+function applyCatalog(s) {
+  const first = view.catalog === undefined;
+  view.catalog = s;
   if (first) {
-    view.firstStep = s.step;
     // The performance waits at step 0 for a viewer: Play once the 3D view has had a moment
     // to receive the scene, so the first visit sees the song from its first note.
-    $("viewer").onload = () => setTimeout(() => { if (view.state.waiting) control("play"); }, 1500);
+    $("viewer").onload = () => setTimeout(() => { if (view.state?.waiting) control("play"); }, 1500);
     $("viewer").src = `${location.protocol}//${location.hostname}:${s.viser_port}/`;
     fillSelect($("job-method"), s.methods.map((m) => ({ value: m, label: m })), "e2e");
   }
-  fillSelect($("song"), s.songs.map((n) => ({ value: n, label: n })), s.song);
-  fillSelect($("policy"), s.policies.map((p) => ({ value: p.id, label: p.label })), s.policy);
+  fillChoices();
+}
+
+// The song, policy and speed choices: the catalog's items, the state's selection.
+function fillChoices() {
+  const c = view.catalog, s = view.state;
+  if (!c) return;
+  fillSelect($("song"), c.songs.map((n) => ({ value: n, label: n })), s?.song);
+  fillSelect($("policy"), c.policies.map((p) => ({ value: p.id, label: p.label })), s?.policy);
+  fillSelect($("speed"), c.speeds.map((v) => ({ value: String(v), label: `${v}×` })), s ? String(s.speed) : undefined);
   fillSelect($("job-base"), [{ value: "", label: "(none)" }].concat(
-    s.policies.filter((p) => p.source !== "none" && !p.method.startsWith("residual")).map((p) => ({ value: p.id, label: p.label }))));
+    c.policies.filter((p) => p.source !== "none" && !p.method.startsWith("residual")).map((p) => ({ value: p.id, label: p.label }))));
+}
+
+// `asked`: when the request that brought `s` was sent (a pushed state: when it arrived).
+function applyState(s, asked = performance.now()) {
+  if (view.state === null) view.firstStep = s.step;  // what a late visitor first saw (tests)
+  view.state = s;
+  fillChoices();
   $("job-song").textContent = s.song;
-  fillSelect($("speed"), s.speeds.map((v) => ({ value: String(v), label: `${v}×` })), String(s.speed));
   $("no-policy").hidden = s.has_policy;
   $("progress").textContent = s.error ? `step ${s.step} / ${s.steps}: ${s.error}`
     : `step ${s.step} / ${s.steps}${s.finished ? " (finished: Play plays it again)" : s.waiting ? " (waiting for the 3D view)" : s.playing ? "" : " (paused)"}`;
@@ -89,15 +107,43 @@ async function refreshState() {
 
 async function refreshRoll() {
   const since = view.generation === view.state?.generation ? view.onsets.length : 0;
-  const r = await api(`/api/roll?since=${since}&generation=${view.generation}&notes_version=${view.notesVersion ?? -1}`);
+  applyRoll(await api(`/api/roll?since=${since}&generation=${view.generation}&notes_version=${view.notesVersion ?? -1}`));
+}
+
+// An increment of the roll: onsets from index `r.since` on (a new generation starts over).
+function applyRoll(r) {
   if (r.generation !== view.generation) view.onsets = [];
   view.generation = r.generation;
   if (r.notes !== null) { view.notes = r.notes; view.notesVersion = r.notes_version; }
-  view.onsets = view.onsets.concat(r.onsets);
+  view.onsets = view.onsets.slice(0, r.since).concat(r.onsets);
   view.step = r.step;
   view.steps = r.steps;
   drawRoll();
   drawLoudness();
+}
+
+// The performance is pushed (Server-Sent Events, /api/stream); where the stream cannot be
+// held, the page falls back to polling /api/state and /api/roll.
+function follow() {
+  if (!window.EventSource) return poll();
+  const stream = new EventSource("/api/stream");
+  let opened = false;
+  const on = (name, fn) => stream.addEventListener(name, (e) => {
+    try { fn(JSON.parse(e.data)); } catch (err) { say(err.message, true); }
+  });
+  on("catalog", applyCatalog);
+  on("state", (s) => applyState(s));
+  on("roll", applyRoll);
+  stream.onopen = () => { opened = true; view.streaming = true; };
+  stream.onerror = () => {
+    view.streaming = false;
+    if (!opened) { stream.close(); poll(); }  // never connected: poll instead (the browser retries a dropped one)
+  };
+}
+
+function poll() {
+  loop(refreshState, 300);
+  loop(refreshRoll, 250);
 }
 
 // --- Piano roll ----------------------------------------------------------------------
@@ -365,7 +411,7 @@ async function control(action, extra = {}) {
 }
 
 async function selectPolicy(policy) {
-  try { await api("/api/select", { json: { policy } }); say(`playing ${policy}`); view.onsets = []; await refreshState(); }
+  try { await api("/api/select", { json: { policy } }); say(`playing ${policy}`); await refreshState(); }
   catch (e) { say(e.message, true); }
 }
 
@@ -384,7 +430,7 @@ function wire() {
   };
   $("policy").onchange = (e) => selectPolicy(e.target.value);
   $("song").onchange = async (e) => {
-    try { await api("/api/select", { json: { song: e.target.value } }); view.onsets = []; await refreshState(); } catch (err) { say(err.message, true); }
+    try { await api("/api/select", { json: { song: e.target.value } }); await refreshState(); } catch (err) { say(err.message, true); }
   };
   $("render").onclick = loadAudio;
   $("export-video").onclick = exportVideo;
@@ -423,8 +469,7 @@ async function loop(fn, ms) {
 
 wire();
 refreshState().then(() => {
-  loop(refreshState, 300);
-  loop(refreshRoll, 250);
+  follow();
   loop(refreshJobs, 1500);
   loop(refreshVideo, 1000);
 });
