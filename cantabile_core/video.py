@@ -14,6 +14,7 @@ H.264 video and AAC audio are muxed by PyAV, whose wheels carry their own FFmpeg
 """
 
 import os
+from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 from typing import Callable, Iterator, Optional, Sequence, Tuple
@@ -26,6 +27,46 @@ DEFAULT_FPS = 20
 DEFAULT_SIZE = (640, 360)
 MSAA_SAMPLES = 0
 DEFAULT_CAMERA = "overview"  # a free camera framing the keyboard and both hands (see `FrameRenderer`)
+
+
+@dataclass(frozen=True)
+class Framing:
+    """A free camera in MuJoCo's terms: it looks at `lookat` from `distance`, turned by
+    `azimuth` and tilted by `elevation` (degrees). Azimuth 0 looks along +x: from beyond
+    the keyboard toward the player, whose hands reach in from +x, so the forearms never
+    hide the fingers."""
+
+    lookat: Tuple[float, float, float]
+    distance: float
+    azimuth: float = 0.0
+    elevation: float = -45.0
+
+    def position(self) -> Tuple[float, float, float]:
+        """Where the camera is (what viser, which takes a position and a look-at, needs)."""
+        az, el = np.deg2rad(self.azimuth), np.deg2rad(self.elevation)
+        forward = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        return tuple(float(v) for v in np.asarray(self.lookat) - self.distance * forward)
+
+
+OVERVIEW = Framing(lookat=(0.07, 0.0, 0.05), distance=0.9, elevation=-58.0)
+"""The whole keyboard (88 keys, 1.2 m) across a 16:9 frame at MuJoCo's 45-degree fovy."""
+KEYBOARD_HALF_WIDTH = 0.6  # m, what OVERVIEW's distance frames on each side of its look-at
+FRAME_MARGIN = 0.1  # m beyond the outermost keys played: room for the hand playing them
+FRAME_MIN_HALF_WIDTH = 0.25  # m: never so close that a hand fills the frame
+
+
+def framing(key_y: Sequence[float]) -> Framing:
+    """The overview narrowed to the keys a performance plays (their centres along the
+    keyboard, world y): centred on them, and only as far away as frames them with a hand's
+    width to spare, so the fingers are large enough to follow. No keys: the overview."""
+    if len(key_y) == 0:
+        return OVERVIEW
+    lo, hi = float(np.min(key_y)), float(np.max(key_y))
+    half = min(max((hi - lo) / 2 + FRAME_MARGIN, FRAME_MIN_HALF_WIDTH), KEYBOARD_HALF_WIDTH)
+    centre = float(np.clip((lo + hi) / 2, -KEYBOARD_HALF_WIDTH + half, KEYBOARD_HALF_WIDTH - half))
+    x, _, z = OVERVIEW.lookat
+    return Framing(lookat=(x, centre, z), distance=OVERVIEW.distance * half / KEYBOARD_HALF_WIDTH,
+                   azimuth=OVERVIEW.azimuth, elevation=OVERVIEW.elevation)
 
 
 class VideoError(ValueError):
@@ -74,17 +115,17 @@ class FrameRenderer:
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         self.camera = self._camera(model, camera)
 
-    def _camera(self, model, name: str):
+    def _camera(self, model, name):
+        """`name`: the overview, a model camera's name, or a `Framing`."""
         mujoco = self.mujoco
-        if name == DEFAULT_CAMERA:
+        if name == DEFAULT_CAMERA or isinstance(name, Framing):
+            framing = name if isinstance(name, Framing) else OVERVIEW
             camera = mujoco.MjvCamera()
             camera.type = mujoco.mjtCamera.mjCAMERA_FREE
-            # From beyond the keyboard, facing the player (the hands reach in from +x), so
-            # the forearms never hide the fingers; the whole keyboard in the width.
-            camera.lookat[:] = (0.05, 0.0, 0.05)
-            camera.distance = 0.9
-            camera.azimuth = 0.0
-            camera.elevation = -45.0
+            camera.lookat[:] = framing.lookat
+            camera.distance = framing.distance
+            camera.azimuth = framing.azimuth
+            camera.elevation = framing.elevation
             return camera
         names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
         if name not in names:

@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 import viser
 
-from cantabile_core import constants as C
+from cantabile_core import constants as C, video
 
 COLORS = {
     "matched": (40, 190, 90),
@@ -23,20 +23,26 @@ COLORS = {
     "wrong": (160, 160, 160),
 }
 NEAR_STEPS = 2  # a key struck this many control steps from its written onset shows as early/late
+LIGHT_WIDEN = 1.2  # a key light's width against its key's
+LIGHT_RAISE = 0.003  # m a key light stands above its key's top
+CAMERA_FOV_DEG = 45.0  # MuJoCo's default fovy, so a framing looks in the studio as in a video
 
 
-# From behind and above the player (the hands reach in from +x), the keyboard across the view.
-CAMERA_POSITION = (0.62, 0.0, 0.78)
-CAMERA_LOOK_AT = (0.08, 0.0, 0.0)
-
-
-def set_initial_camera(server: viser.ViserServer) -> None:
-    """The pose every new client starts from and "Reset View" returns to. (A camera set per
-    client on connect loses to the pose the client sends when its own view initialises.)"""
+def frame_camera(server: viser.ViserServer, framing: video.Framing, clients=()) -> None:
+    """Points the initial camera (every new client starts from it, and "Reset View" returns
+    to it) and the given clients' cameras at `framing`. (A camera set per client on
+    connect loses to the pose the client sends when its own view initialises: new clients
+    take the initial camera instead.)"""
+    position, look_at = framing.position(), framing.lookat
     server.initial_camera.up = (0.0, 0.0, 1.0)
-    server.initial_camera.position = CAMERA_POSITION
-    server.initial_camera.look_at = CAMERA_LOOK_AT
-    server.initial_camera.fov = np.deg2rad(55.0)
+    server.initial_camera.position = position
+    server.initial_camera.look_at = look_at
+    server.initial_camera.fov = np.deg2rad(CAMERA_FOV_DEG)
+    for client in clients:
+        with client.atomic():
+            client.camera.up_direction = (0.0, 0.0, 1.0)
+            client.camera.position = position
+            client.camera.look_at = look_at
 
 
 def classify(realised: Optional[int], target: Optional[int], tau: float = C.VELOCITY_F1_TOLERANCE,
@@ -69,9 +75,17 @@ class PianoScene:
         sizes = self.model.geom_size[self._key_geoms]
         self._boxes = []
         for k, size in enumerate(sizes):
-            dims = (2 * size[0] * 1.01, 2 * size[1] * 1.05, 2 * size[2] * 1.05)
+            # Wider than the key and standing proud of it, so a lit key shows beside and
+            # between the fingers on it, and over its neighbours.
+            dims = (2 * size[0] * 1.01, 2 * size[1] * LIGHT_WIDEN, 2 * size[2] + 2 * LIGHT_RAISE)
             self._boxes.append(server.scene.add_box(f"/key_lights/{k}", color=COLORS["matched"], dimensions=dims, visible=False, cast_shadow=False))
         self._lit: Dict[int, str] = {}
+
+    def frame(self, keys) -> None:
+        """Frames the keys a performance plays, with the hands playing them (`video.framing`),
+        for new viewers and the ones already watching."""
+        y = self.data.geom_xpos[self._key_geoms[np.asarray(keys, dtype=int)], 1] if len(keys) else []
+        frame_camera(self.server, video.framing(y), self.server.get_clients().values())
 
     def light(self, key: int, kind: str) -> None:
         self._lit[key] = kind
@@ -90,7 +104,7 @@ class PianoScene:
             for key, kind in self._lit.items():
                 gid = self._key_geoms[key]
                 box = self._boxes[key]
-                box.position = tuple(self.data.geom_xpos[gid])
+                box.position = tuple(self.data.geom_xpos[gid] + LIGHT_RAISE * self.data.geom_xmat[gid].reshape(3, 3)[:, 2])
                 quat = np.zeros(4)
                 mujoco.mju_mat2Quat(quat, self.data.geom_xmat[gid])
                 box.wxyz = tuple(quat)

@@ -32,7 +32,6 @@ from cantabile_core.train import METHODS
 from studio.guard import Guard, allowed_hosts, host_name
 from studio.jobs import JobConflict, JobError, JobManager, UnknownJob
 from studio.library import KINEMATIC, MAX_UPLOAD_BYTES, Library, LibraryError, TooLarge, UnknownName
-from studio.scene import set_initial_camera
 from studio.session import SPEEDS, LiveSession
 from studio.video_export import VideoExport
 
@@ -62,7 +61,6 @@ class Studio:
         self.viser = viser.ViserServer(host=host, port=viser_port or free_port(host), verbose=False)
         self.viser.gui.configure_theme(show_logo=False, show_share_button=False)
         self.viser.gui.main_panel.minimize()  # the page has its own controls; keep the scene clear
-        set_initial_camera(self.viser)
         self.lock = threading.RLock()
         self.render_lock = threading.Lock()
         self.video = VideoExport(self.library.data_dir / "video")

@@ -56,6 +56,8 @@ class LiveSession:
         self.lock = threading.RLock()
         self.env.reset(seed=0)  # dm_control builds the final Physics on the first reset
         self.scene = PianoScene(viser_server, self.env.physics, self.env.task.piano) if viser_server is not None else None
+        if self.scene is not None:  # the camera frames the keys this song plays
+            self.scene.frame(np.flatnonzero(self.env.task.targets.active.any(axis=0)))
         self.speed = speed
         self.playing = playing
         self.waiting = not playing  # at step 0 until the first Play: no one has seen it start

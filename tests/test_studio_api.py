@@ -15,10 +15,11 @@ from pathlib import Path
 import pretty_midi
 import pytest
 import httpx
+import numpy as np
 import uvicorn
 from fastapi.testclient import TestClient
 
-from cantabile_core import rollout, songs
+from cantabile_core import rollout, songs, video
 from studio.jobs import JobError, JobManager
 from studio.library import Library
 from studio.server import Studio, create_app, free_port
@@ -411,3 +412,18 @@ def wait_for(condition, timeout_s: float, what: str):
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
         time.sleep(0.05)
+
+
+def test_the_camera_frames_the_keys_the_song_plays(studio):
+    # Twinkle keeps to an octave and a half: the view closes in on it, every key it plays
+    # inside the frame, instead of showing all 88 keys with the hands small in the middle.
+    physics, piano = studio.session.env.physics, studio.session.env.task.piano
+    played = np.flatnonzero(studio.session.env.task.targets.active.any(axis=0))
+    y = physics.data.geom_xpos[[physics.bind(piano.keys[k].geom[0]).element_id for k in played], 1]
+    camera = studio.viser.initial_camera
+    framing = video.framing(y)
+    assert np.allclose(camera.look_at, framing.lookat) and np.allclose(camera.position, framing.position())
+    assert framing.distance < 0.6 * video.OVERVIEW.distance
+    half_width = video.KEYBOARD_HALF_WIDTH * framing.distance / video.OVERVIEW.distance
+    assert framing.lookat[1] - half_width < y.min() and y.max() < framing.lookat[1] + half_width
+    assert np.isclose(video.framing(np.linspace(-0.6, 0.6, 88)).distance, video.OVERVIEW.distance)  # a full keyboard
