@@ -1,4 +1,4 @@
-# Two commands do everything (see README):  make studio  |  make test
+# Two commands do everything (see README):  make studio  |  make test-all  (make test: the fast tier)
 # Both are idempotent: set-up steps skip what is already installed.
 
 SHELL := /bin/bash
@@ -8,7 +8,7 @@ APT_PACKAGES := build-essential python3-dev portaudio19-dev libfluidsynth3 chrom
 SONG ?= clair_de_lune
 OUT ?= runs/rollout-$(SONG)
 
-.PHONY: setup system venv studio rollout test test-fast bench
+.PHONY: setup system venv studio rollout test test-all bench
 
 setup: system venv
 
@@ -36,11 +36,13 @@ rollout: setup
 
 # One worker per core (pytest-xdist), each test file kept on one worker (module fixtures:
 # one studio, one browser); the longest files are dispatched first (tests/conftest.py).
-test: setup
-	$(PY) -m pytest -q -n auto --dist loadfile --no-loadscope-reorder
+PYTEST := $(PY) -m pytest -q -n auto --dist loadfile --no-loadscope-reorder
 
-test-fast: setup  # between changes: everything but the tests marked slow
-	$(PY) -m pytest -q -n auto --dist loadfile --no-loadscope-reorder -m "not slow"
+test: setup  # the fast tier, between changes: everything not marked slow or browser
+	$(PYTEST) -m "not slow and not browser"
+
+test-all: setup  # every tier (CI): the fast one, the browser, Ray, training processes, video
+	$(PYTEST)
 
 bench: setup
 	$(PY) benchmarks/env_step.py

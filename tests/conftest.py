@@ -14,7 +14,7 @@ sys.path.insert(0, str(ROOT))
 torch.set_num_threads(1)
 
 
-# The longest files first: with one worker per core (`make test`), a long file that
+# The longest files first: with one worker per core (`make test-all`), a long file that
 # starts last would run alone at the end. The Makefile passes --no-loadscope-reorder, or
 # pytest-xdist would send the files with the most tests first instead (the sweep's few,
 # long tests then ran alone for 20 minutes at the end).

@@ -10,7 +10,7 @@ import pytest
 from cantabile_core import checkpoints, evaluation, songs
 from cantabile_core import constants as C
 
-pytestmark = pytest.mark.slow  # see pyproject.toml: `make test-fast` leaves these out
+pytestmark = pytest.mark.slow  # see pyproject.toml: `make test` leaves these out
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -19,7 +19,7 @@ import numpy as np
 import uvicorn
 from fastapi.testclient import TestClient
 
-from cantabile_core import rollout, songs, video
+from cantabile_core import checkpoints, rollout, songs, video
 from studio.jobs import JobError, JobManager
 from studio.library import Library
 from studio.server import Studio, create_app, free_port
@@ -427,3 +427,23 @@ def test_the_camera_frames_the_keys_the_song_plays(studio):
     half_width = video.KEYBOARD_HALF_WIDTH * framing.distance / video.OVERVIEW.distance
     assert framing.lookat[1] - half_width < y.min() and y.max() < framing.lookat[1] + half_width
     assert np.isclose(video.framing(np.linspace(-0.6, 0.6, 88)).distance, video.OVERVIEW.distance)  # a full keyboard
+
+
+def test_listing_policies_reads_no_weights(tmp_path, monkeypatch):
+    # Nocturne ships five checkpoints: the state a page reads lists them all from their
+    # configs, and their weights are read only when one is chosen to play.
+    read = []
+    real = checkpoints.load_file
+    monkeypatch.setattr(checkpoints, "load_file", lambda path, *a, **k: read.append(path) or real(path, *a, **k))
+    studio = Studio("nocturne", tmp_path)
+    try:
+        read.clear()  # what the start itself loaded (the default policy) does not count
+        client = TestClient(create_app(studio, PORT), base_url=BASE)
+        policies = client.get("/api/state").json()["policies"]
+        assert sum(p["source"] == "shipped" for p in policies) >= 5
+        assert read == [], f"/api/state read weights: {read}"
+        shipped = next(p["id"] for p in policies if p["source"] == "shipped")
+        assert client.post("/api/select", json={"policy": shipped}).status_code == 200
+        assert len(read) == 1  # chosen: its weights, once
+    finally:
+        studio.close()

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.slow  # see pyproject.toml: `make test-fast` leaves these out
+pytestmark = [pytest.mark.browser, pytest.mark.slow]  # see pyproject.toml: `make test` leaves these out
 
 sync_api = pytest.importorskip("playwright.sync_api")
 

@@ -13,7 +13,7 @@ import pytest
 
 from cantabile_core import checkpoints, sweep
 
-pytestmark = pytest.mark.slow  # see pyproject.toml: `make test-fast` leaves these out
+pytestmark = pytest.mark.slow  # see pyproject.toml: `make test` leaves these out
 
 STEPS, WARMUP = 176, 40  # base at 8/11 = 128 steps, residuals 48
 
