@@ -26,6 +26,7 @@ from robopianist.suite.tasks import piano_with_shadow_hands
 
 from cantabile_core import constants as C
 from cantabile_core import fingering, rewards, sensing, songs
+from cantabile_core.targets import ScoreTargets, check_intensity, command_velocity
 
 
 @dataclass
@@ -57,13 +58,6 @@ class TaskConfig:
 
 
 FINGERING_MODES = ("auto", "labels", "ot")
-
-
-def check_intensity(c: float) -> float:
-    c = float(c)
-    if not np.isfinite(c) or c <= 0:
-        raise ValueError(f"intensity must be a positive number (0.5..1.5 is the trained range), got {c}")
-    return c
 
 
 @dataclass
@@ -101,7 +95,7 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
         )
         self._sensor = sensing.VelocitySensingMidiModule()
         self.piano._midi_module = self._sensor  # the piano calls it after every substep
-        self._targets = songs.ScoreTargets.from_trajectory(self._notes, self._sustains)
+        self._targets = ScoreTargets.from_trajectory(self._notes, self._sustains)
         self._reset_dynamics_state()
 
     # Setup.
@@ -211,7 +205,7 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
         rows = self._targets.onset_velocity[t : t + n]
         goal = np.zeros((n, C.NUM_KEYS))
         if len(rows):
-            goal[: len(rows)] = rewards.command_velocity(rows, self._intensity) / C.MAX_VELOCITY
+            goal[: len(rows)] = command_velocity(rows, self._intensity) / C.MAX_VELOCITY
         self._velocity_goal = goal.ravel()
 
     # Intensity.
@@ -235,7 +229,7 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
         return self._config
 
     @property
-    def targets(self) -> songs.ScoreTargets:
+    def targets(self) -> ScoreTargets:
         return self._targets
 
     @property

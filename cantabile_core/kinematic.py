@@ -45,7 +45,7 @@ import scipy.linalg
 
 from cantabile_core import constants as C
 from cantabile_core import fingering as fingering_lib
-from cantabile_core import rewards
+from cantabile_core.targets import command_velocity
 
 # --- Constants of the controller, each with its reason ---------------------------------
 # The plan's version: part of the fingerprint a residual is checked against, with the
@@ -587,7 +587,7 @@ class KinematicPianist:
             return None
         key = (finger, i, intensity)
         if key not in self._strikes:
-            g = int(rewards.command_velocity([strokes[i].velocity], intensity)[0])
+            g = int(command_velocity([strokes[i].velocity], intensity)[0])
             self._strikes[key] = Strike(strokes[i], g, *self.calibration.strike_for(finger, g))
         return self._strikes[key]
 

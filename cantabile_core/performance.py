@@ -11,11 +11,10 @@ import tempfile
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
 import pretty_midi
 
 from cantabile_core import constants as C
-from cantabile_core.rewards import command_velocity
+from cantabile_core.targets import command_velocity
 
 PIANO_PROGRAM = 0  # General MIDI acoustic grand piano.
 
@@ -65,18 +64,11 @@ def performance_midi(performance, steps: int, dt: float = C.CONTROL_TIMESTEP) ->
 def reference_midi(targets, intensity_per_step, dt: float = C.CONTROL_TIMESTEP) -> pretty_midi.PrettyMIDI:
     """The score on the control grid; `intensity_per_step` is c at each step (or one float)."""
     pm, piano = _new_midi()
-    steps = targets.steps
-    given = np.atleast_1d(np.asarray(intensity_per_step, dtype=np.float64))
-    # Steps not yet played (a performance in progress) keep the last commanded c.
-    c = np.concatenate([given, np.full(max(steps - len(given), 0), given[-1])])[:steps]
-    for t, k in zip(*np.nonzero(targets.onset_velocity)):
-        end = t + 1
-        while end < steps and targets.active[end, k] and not targets.onset_velocity[end, k]:
-            end += 1
-        velocity = int(command_velocity([targets.onset_velocity[t, k]], c[t])[0])
-        piano.notes.append(
-            pretty_midi.Note(velocity=velocity, pitch=int(k) + C.MIN_MIDI_PITCH, start=t * dt, end=end * dt)
-        )
+    c = targets.intensity_per_step(intensity_per_step)  # steps not yet played keep the last c
+    for note in targets.notes():
+        velocity = int(command_velocity([note.written], c[note.step])[0])
+        piano.notes.append(pretty_midi.Note(velocity=velocity, pitch=note.key + C.MIN_MIDI_PITCH,
+                                            start=note.step * dt, end=note.end * dt))
     piano.notes.sort(key=lambda n: (n.start, n.pitch))
     _add_sustain(piano, targets.sustain.tolist(), dt)
     return pm

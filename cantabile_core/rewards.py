@@ -54,12 +54,3 @@ def composite_reward(
 ) -> float:
     """r = r_note + lambda_vel * r_vel + lambda_onset * r_onset."""
     return float(r_note + lambda_vel * r_vel + lambda_onset * r_onset)
-
-
-def command_velocity(target, intensity: float) -> np.ndarray:
-    """Intensity command: g_cmd = clip(round(c * g), 1, 127) for every non-zero g; 0 stays 0."""
-    if not np.isfinite(intensity) or intensity <= 0:
-        raise ValueError(f"intensity must be a positive number, got {intensity!r}")
-    g = np.asarray(target, dtype=np.float64)
-    commanded = np.clip(np.rint(intensity * g), C.MIN_VELOCITY, C.MAX_VELOCITY)
-    return np.where(g > 0, commanded, 0).astype(np.int64)

@@ -18,6 +18,7 @@ from note_seq.protobuf import music_pb2
 from robopianist.music import library, midi_file
 
 from cantabile_core import constants as C
+from cantabile_core.targets import ScoreTargets
 
 DATA_DIR = Path(__file__).parent / "data"
 PIG_DIR_ENV = "CANTABILE_PIG_DIR"
@@ -341,54 +342,6 @@ def load(name_or_path: str) -> Song:
 
 
 # --- Score on the control grid --------------------------------------------------------
-
-
-@dataclass
-class ScoreTargets:
-    """The score as the task sees it, on the control grid (T steps).
-
-    active[t, k]: key k must be down at step t (RoboPianist's goal).
-    onset_velocity[t, k]: written velocity of a score onset of key k at step t, else 0.
-    An onset is a rising edge of `active`, which is where RoboPianist's goal demands a
-    fresh press (a repeated note gets a one-step gap before it).
-    """
-
-    active: np.ndarray  # (T, 88) bool
-    onset_velocity: np.ndarray  # (T, 88) int
-    sustain: np.ndarray  # (T,) int
-    fingering: np.ndarray  # (T, 88) int, -1 where not given
-
-    @classmethod
-    def from_trajectory(cls, notes, sustains) -> "ScoreTargets":
-        steps = len(notes)
-        active = np.zeros((steps, C.NUM_KEYS), dtype=bool)
-        velocity = np.zeros((steps, C.NUM_KEYS), dtype=np.int64)
-        fingering = np.full((steps, C.NUM_KEYS), -1, dtype=np.int64)
-        for t, step_notes in enumerate(notes):
-            for note in step_notes:
-                active[t, note.key] = True
-                velocity[t, note.key] = note.velocity
-                fingering[t, note.key] = note.fingering
-        onset = active.copy()
-        onset[1:] &= ~active[:-1]
-        return cls(
-            active=active,
-            onset_velocity=np.where(onset, velocity, 0),
-            sustain=np.asarray(sustains, dtype=np.int64),
-            fingering=fingering,
-        )
-
-    @property
-    def steps(self) -> int:
-        return len(self.active)
-
-    def onsets_at(self, t: int, intensity: float = 1.0) -> Dict[int, int]:
-        """key -> commanded target velocity for the score onsets at step t."""
-        from cantabile_core.rewards import command_velocity
-
-        row = self.onset_velocity[t]
-        keys = np.flatnonzero(row)
-        return dict(zip(keys.tolist(), command_velocity(row[keys], intensity).tolist()))
 
 
 def score_targets(midi: midi_file.MidiFile, dt: float = C.CONTROL_TIMESTEP) -> ScoreTargets:

@@ -17,7 +17,7 @@ def add_commands(sub) -> None:
                    help="for --method residual: a base checkpoint directory, or 'kinematic' (the score-driven pianist)")
     p.add_argument("--steps", type=int, default=None, help="environment steps (default: the protocol's)")
     p.add_argument("--protocol", choices=tuple(train.PROTOCOLS), default="cpu")
-    p.add_argument("--intensity-randomization", action="store_true", help="draw c ~ U[0.5, 1.5] per episode")
+    p.add_argument("--intensity-randomization", action="store_true", help=f"draw c ~ U[{C.INTENSITY_MIN}, {C.INTENSITY_MAX}] per episode")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--utd", type=int, default=1, help="updates per environment step")
     p.add_argument("--workers", type=int, default=1, help="simulation worker processes")

@@ -25,7 +25,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from pydantic import BaseModel
 
-from cantabile_core import audio, checkpoints, performance as perf_io, songs
+from cantabile_core import audio, checkpoints, constants as C, performance as perf_io, songs
 from cantabile_core.cli import positive_int
 from cantabile_core.train import METHODS
 
@@ -244,6 +244,7 @@ def create_app(studio: Studio, port: int = 8080, allow_hosts=(), token: Optional
     def catalog() -> dict:
         """What changes only when the library or the song does: songs, policies, choices."""
         return {"viser_port": studio.viser.get_port(), "speeds": SPEEDS, "methods": METHODS,
+                "intensity_range": [C.INTENSITY_MIN, C.INTENSITY_MAX],
                 "songs": studio.library.song_names(), "policies": studio.library.as_dicts(studio.session.song.name)}
 
     def roll_increment(since: int, generation: int, notes_version: int) -> dict:

@@ -18,7 +18,7 @@ import numpy as np
 
 from cantabile_core import metrics, performance as perf_io, rollout
 from cantabile_core import constants as C
-from cantabile_core.rewards import command_velocity
+from cantabile_core.targets import check_intensity, command_velocity
 
 from studio.library import NO_POLICY, PolicyEntry
 from studio.scene import NEAR_STEPS, PianoScene, classify
@@ -109,9 +109,7 @@ class LiveSession:
 
     def set_intensity(self, c: float) -> None:
         """Queues c for the next control step."""
-        c = float(c)
-        if not (C.INTENSITY_MIN <= c <= C.INTENSITY_MAX):
-            raise ValueError(f"intensity must be within [{C.INTENSITY_MIN}, {C.INTENSITY_MAX}], got {c}")
+        c = check_intensity(c, trained_range=True)
         with self._pending_lock:  # not the session lock: a request never waits for a control step
             self._pending_intensity = c
             self._requested_at = time.perf_counter()
@@ -234,14 +232,10 @@ class LiveSession:
         history = self.env.task.performance.intensity
         current = self.intensity
         notes = []
-        for t, k in zip(*np.nonzero(targets.onset_velocity)):
-            end = t + 1
-            while end < targets.steps and targets.active[end, k] and not targets.onset_velocity[end, k]:
-                end += 1
-            written = int(targets.onset_velocity[t, k])
-            c = history[t] if t < len(history) else current
-            notes.append({"step": int(t), "end": int(end), "key": int(k), "pitch": int(k) + C.MIN_MIDI_PITCH,
-                          "written": written, "target": int(command_velocity([written], c)[0])})
+        for note in targets.notes():
+            c = history[note.step] if note.step < len(history) else current
+            notes.append({"step": note.step, "end": note.end, "key": note.key, "pitch": note.key + C.MIN_MIDI_PITCH,
+                          "written": note.written, "target": int(command_velocity([note.written], c)[0])})
         return notes
 
     def totals(self) -> Dict:

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from cantabile_core import constants as C
-from cantabile_core.rewards import command_velocity, onset_reward, rho, velocity_reward
+from cantabile_core.rewards import onset_reward, rho, velocity_reward
+from cantabile_core.targets import command_velocity
 from cantabile_core.sensing import omega_to_velocity
 
 

@@ -62,6 +62,7 @@ function applyCatalog(s) {
     $("viewer").onload = () => setTimeout(() => { if (view.state?.waiting) control("play"); }, 1500);
     $("viewer").src = `${location.protocol}//${location.hostname}:${s.viser_port}/`;
     fillSelect($("job-method"), s.methods.map((m) => ({ value: m, label: m })), "e2e");
+    [$("intensity").min, $("intensity").max] = s.intensity_range;  // the range the policies were trained on
   }
   fillChoices();
 }
