@@ -15,7 +15,7 @@ from typing import Optional
 import numpy as np
 import pretty_midi
 
-from cantabile_core.performance import atomic_write_bytes
+from cantabile_core.files import atomic_write_bytes
 
 SAMPLE_RATE = 22050  # Hz; the metrics' spectrograms are defined at this rate.
 GAIN = 0.5  # FluidSynth master gain, fixed for every render (higher clips inside FluidSynth's 16 bits).

@@ -16,14 +16,14 @@ new one, never a mix (a mismatch is detected and reported).
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, Optional, Union
+from typing import Callable, Dict, Union
 
 import numpy as np
 import torch
 from safetensors.torch import load_file, save
 
 from cantabile_core import __version__, kinematic
-from cantabile_core.performance import atomic_write_bytes
+from cantabile_core.files import atomic_write_bytes
 
 FORMAT_VERSION = 1
 CONFIG = "config.json"

@@ -6,14 +6,14 @@ pedal as played. `reference_midi` writes the score as the task sees it: onsets o
 control grid, velocities at the commanded intensity of their step.
 """
 
-import os
-import tempfile
+import io
 from pathlib import Path
 from typing import Sequence
 
 import pretty_midi
 
 from cantabile_core import constants as C
+from cantabile_core.files import atomic_write_bytes
 from cantabile_core.targets import command_velocity
 
 PIANO_PROGRAM = 0  # General MIDI acoustic grand piano.
@@ -74,27 +74,7 @@ def reference_midi(targets, intensity_per_step, dt: float = C.CONTROL_TIMESTEP) 
     return pm
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Writes via a temporary file in the same directory and a rename: never half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes files private; these are ordinary outputs
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def midi_bytes(pm: pretty_midi.PrettyMIDI) -> bytes:
-    import io
-
     buffer = io.BytesIO()
     pm.write(buffer)
     return buffer.getvalue()

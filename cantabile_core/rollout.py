@@ -13,6 +13,7 @@ import numpy as np
 
 from cantabile_core import audio, checkpoints, kinematic, metrics, performance as perf_io
 from cantabile_core.env import CantabileEnv, TaskConfig
+from cantabile_core.files import atomic_write_bytes
 
 Policy = Callable[[np.ndarray], np.ndarray]
 
@@ -141,5 +142,5 @@ def write_rollout(result: RolloutResult, out: Path, tau: float = 8) -> Dict[str,
     scores["note_f1"] = result.note_f1()
     scores["steps"] = result.steps
     scores["episode_return"] = result.episode_return
-    perf_io.atomic_write_bytes(out / "metrics.json", (json.dumps(scores, indent=2) + "\n").encode())
+    atomic_write_bytes(out / "metrics.json", (json.dumps(scores, indent=2) + "\n").encode())
     return scores

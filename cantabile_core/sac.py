@@ -28,7 +28,7 @@ non-zeros, and the learner's saved state is the same in either layout.
 """
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np

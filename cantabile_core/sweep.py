@@ -15,7 +15,6 @@ the ray backend (`pip install .[ray]`).
 """
 
 import json
-import os
 import subprocess
 import sys
 import time
@@ -24,11 +23,9 @@ from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
 from cantabile_core import checkpoints
-from cantabile_core.performance import atomic_write_bytes
-from cantabile_core.train import BASE_FRACTION, PROTOCOLS
+from cantabile_core.files import atomic_write_bytes
+from cantabile_core.protocols import BASE_FRACTION, PROTOCOLS, SWEEP_BASE_OF as BASE_OF, SWEEP_METHODS as METHODS
 
-METHODS = ("robopianist", "e2e", "residual_rp", "residual_e2e")
-BASE_OF = {"residual_rp": "robopianist", "residual_e2e": "e2e"}
 MAX_ATTEMPTS = 3
 
 

@@ -2,13 +2,9 @@
 
 One function, `train(TrainConfig)`, serves the CLI, the studio's jobs and the tests.
 
-Methods (compute-matched, see `PROTOCOLS`):
-  robopianist  lambda_vel = lambda_onset = 0 (RoboPianist's reward), same observation
-  e2e          the composite reward (lambda_vel = 0.2, lambda_onset = 0.5)
-  residual     a finger-only residual on a frozen base checkpoint, composite reward
-
-A baseline run (robopianist or e2e) saves a base checkpoint at 8/11 of its steps in
-DIR/base, so the residual methods reuse the baselines' runs.
+The methods and their compute-matched budgets are in `protocols.py`. A baseline run
+(robopianist or e2e) saves a base checkpoint at 8/11 of its steps in DIR/base, so the
+residual methods reuse the baselines' runs.
 
 Throughput: the learner is the bottleneck, so simulation runs in worker processes
 (one per core left over) while the learner updates; the worker may run at most
@@ -17,7 +13,6 @@ Throughput: the learner is the bottleneck, so simulation runs in worker processe
 """
 
 import json
-import math
 import multiprocessing as mp
 import os
 import platform
@@ -34,21 +29,14 @@ from typing import Dict, List, Optional, Union
 import numpy as np
 import torch
 
-from cantabile_core import __version__, checkpoints, residual
+from cantabile_core import checkpoints, residual
 from cantabile_core import sac as sac_lib
 from cantabile_core import constants as C
 from cantabile_core.env import CantabileEnv, TaskConfig
-from cantabile_core.performance import atomic_write_bytes
+from cantabile_core.files import atomic_write_bytes
+from cantabile_core.protocols import BASE_FRACTION, METHODS, PROTOCOLS
 
-METHODS = ("robopianist", "e2e", "residual")
 KINEMATIC_BASE = checkpoints.KINEMATIC_BASE
-PROTOCOLS = {
-    # steps per method: baselines run `baseline`, a residual runs `residual` on the base
-    # saved at `base` (= 8/11 of the baseline run).
-    "paper": {"baseline": 11_000_000, "base": 8_000_000, "residual": 3_000_000},
-    "cpu": {"baseline": 275_000, "base": 200_000, "residual": 75_000},
-}
-BASE_FRACTION = 8 / 11
 LEAD_STEPS = 16  # how far simulation may run ahead of the learner
 
 

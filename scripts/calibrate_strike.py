@@ -23,7 +23,7 @@ from robopianist.music import midi_file
 
 from cantabile_core import kinematic, songs
 from cantabile_core.env import CantabileEnv, TaskConfig
-from cantabile_core.performance import atomic_write_bytes
+from cantabile_core.files import atomic_write_bytes
 
 # m above the key top the finger waits at: resting on the key (0) the strike only pushes
 # it down (velocity ~10-20 on the probe), from 5 mm it is near 45, from 3-5 cm 60-80.

@@ -99,7 +99,7 @@ def progress(run: Run, runs_dir: Path) -> Dict:
     recent steps/s, and a state word ("training" while its log was written in the last
     LIVE_S seconds)."""
     from cantabile_core import checkpoints
-    from cantabile_core.train import PROTOCOLS
+    from cantabile_core.protocols import PROTOCOLS
 
     out = runs_dir / run.key
     budget = PROTOCOLS["cpu"]["residual" if run.base else "baseline"]

@@ -12,9 +12,9 @@ import platform
 import sys
 from pathlib import Path
 
-from cantabile_core import checkpoints, evaluation, metrics, songs, train
+from cantabile_core import checkpoints, evaluation, metrics, protocols, songs
 from cantabile_core import constants as C
-from cantabile_core.performance import atomic_write_bytes
+from cantabile_core.files import atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parents[1]
 ORDER = ("robopianist", "e2e", "residual_rp", "residual_e2e", "e2e_ir", "e2e_ot", "residual_kinematic")
@@ -122,14 +122,14 @@ def _steps(row) -> str:
         return "no training"
     if row.get("base_steps") is None:
         return f"{row['train_steps']:,} / {row['budget_steps']:,}"
-    budget = train.PROTOCOLS[row["protocol"]]
+    budget = protocols.PROTOCOLS[row["protocol"]]
     if row["method"] == "residual_kinematic":  # the base is the score-driven pianist: nothing to train
         return f"kinematic base + {row['train_steps']:,} / {budget['residual']:,} (the {row['protocol']} residual budget)"
     return f"{row['base_steps']:,} + {row['train_steps']:,} / {budget['base']:,} + {row['budget_steps']:,}"
 
 
 def _full_budget(row) -> bool:
-    base_done = row.get("base_steps") is None or row["base_steps"] >= train.PROTOCOLS[row["protocol"]]["base"]
+    base_done = row.get("base_steps") is None or row["base_steps"] >= protocols.PROTOCOLS[row["protocol"]]["base"]
     return base_done and row["train_steps"] >= row["budget_steps"]
 
 
@@ -148,7 +148,7 @@ def velocity_verdict(rows):
 
 
 def render(data) -> str:
-    budget = train.PROTOCOLS["cpu"]
+    budget = protocols.PROTOCOLS["cpu"]
     lines = [
         "# Results",
         "",

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from cantabile_core import checkpoints
-from cantabile_core.performance import atomic_write_bytes
+from cantabile_core.files import atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -21,12 +21,12 @@ from pathlib import Path
 from typing import Dict, List, Optional
 
 from cantabile_core import checkpoints
-from cantabile_core.performance import atomic_write_bytes
-from cantabile_core.train import METHODS, PROTOCOLS, core_share
+from cantabile_core.files import atomic_write_bytes
+from cantabile_core.protocols import MAX_STEPS, METHODS
+from cantabile_core.train import core_share
 
 TERMINAL = ("done", "failed", "cancelled")
 JOB_ID = re.compile(r"\d{8}-\d{6}-[0-9a-f]{4}")  # what `submit` generates: the only names a request may reach
-MAX_STEPS = max(max(budget.values()) for budget in PROTOCOLS.values())  # the paper protocol's budget
 MAX_SEED = 2**32 - 1  # what numpy's and torch's seeding accept everywhere
 MIN_STEPS = 1_000  # a short job warms up on a fifth of its steps (200 here), then updates on every step
 

@@ -26,8 +26,8 @@ from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from pydantic import BaseModel
 
 from cantabile_core import audio, checkpoints, constants as C, performance as perf_io, songs
-from cantabile_core.cli import positive_int
-from cantabile_core.train import METHODS
+from cantabile_core.cli.args import positive_int
+from cantabile_core.protocols import METHODS
 
 from studio.guard import Guard, allowed_hosts, host_name
 from studio.jobs import JobConflict, JobError, JobManager, UnknownJob

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from cantabile_core import cli, train
+from cantabile_core import cli, protocols, train
 
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("cpu_protocol", ROOT / "scripts" / "cpu_protocol.py")
@@ -31,7 +31,7 @@ def test_protocol_covers_every_shipped_method_and_commands_parse(tmp_path):
         config = train.TrainConfig(song=args.song, method=args.method, out=args.out, base=args.base,
                                    hide_fingering=args.hide_fingering,
                                    intensity_randomization=args.intensity_randomization)
-        assert config.steps == train.PROTOCOLS["cpu"]["residual" if run.base else "baseline"]
+        assert config.steps == protocols.PROTOCOLS["cpu"]["residual" if run.base else "baseline"]
     keys = [r.key for r in runs]
     for run in runs:  # a residual comes after the run that makes its base
         if run.base:

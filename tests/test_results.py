@@ -34,7 +34,7 @@ def test_every_shipped_checkpoint_is_in_results_and_loads():
     on_disk = {str(d.relative_to(ROOT)) for d in (ROOT / "checkpoints").glob("*/*") if checkpoints.is_checkpoint(d)}
     assert listed == on_disk
     for path in on_disk:
-        ckpt = checkpoints.load_checkpoint(ROOT / path)
+        checkpoints.load_checkpoint(ROOT / path)  # loads: a valid config and weights
         assert (ROOT / path / "policy.safetensors").stat().st_size < 10 * 2**20
 
 

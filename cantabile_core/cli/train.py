@@ -1,22 +1,21 @@
 """`cantabile train`, `cantabile eval` and `cantabile intensity-sweep`."""
 
-import argparse
 import json
 from pathlib import Path
 
 from cantabile_core import constants as C
+from cantabile_core.cli.args import UsageError, load_song, positive_number
+from cantabile_core.protocols import METHODS, PROTOCOLS
 
 
 def add_commands(sub) -> None:
-    from cantabile_core import cli, train
-
     p = sub.add_parser("train", help="train a policy (resumes DIR if it holds an unfinished run)")
     p.add_argument("--song", required=True)
-    p.add_argument("--method", required=True, choices=train.METHODS)
+    p.add_argument("--method", required=True, choices=METHODS)
     p.add_argument("--base", type=str, default=None,
                    help="for --method residual: a base checkpoint directory, or 'kinematic' (the score-driven pianist)")
     p.add_argument("--steps", type=int, default=None, help="environment steps (default: the protocol's)")
-    p.add_argument("--protocol", choices=tuple(train.PROTOCOLS), default="cpu")
+    p.add_argument("--protocol", choices=tuple(PROTOCOLS), default="cpu")
     p.add_argument("--intensity-randomization", action="store_true", help=f"draw c ~ U[{C.INTENSITY_MIN}, {C.INTENSITY_MAX}] per episode")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--utd", type=int, default=1, help="updates per environment step")
@@ -45,8 +44,8 @@ def add_commands(sub) -> None:
     p = sub.add_parser("eval", help="evaluate checkpoints on a song: the main comparison table")
     p.add_argument("--song", required=True)
     p.add_argument("--checkpoints", type=Path, nargs="+", required=True)
-    p.add_argument("--tau", type=cli._positive, nargs="+", default=None, help="add the tolerance table")
-    p.add_argument("--intensity", type=cli._positive, default=C.INTENSITY_DEFAULT)
+    p.add_argument("--tau", type=positive_number, nargs="+", default=None, help="add the tolerance table")
+    p.add_argument("--intensity", type=positive_number, default=C.INTENSITY_DEFAULT)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)
 
@@ -58,9 +57,9 @@ def add_commands(sub) -> None:
 
 
 def cmd_train(args) -> int:
-    from cantabile_core import cli, sac, train
+    from cantabile_core import sac, train  # torch and MuJoCo: 4 s
 
-    song = cli._load_song(args.song)  # validates the name before any work starts
+    song = load_song(args.song)  # validates the name before any work starts
     sac_config = sac.SACConfig() if args.warmup is None else sac.SACConfig(warmup_steps=args.warmup)
     try:
         config = train.TrainConfig(
@@ -77,19 +76,19 @@ def cmd_train(args) -> int:
             print(f"note: training {song.name} without fingering labels: fingering is discovered (--fingering ot)")
         out = train.train(config)
     except (train.TrainError, ValueError) as error:
-        raise cli.UsageError(str(error)) from None
+        raise UsageError(str(error)) from None
     print(f"checkpoint: {out}")
     return 0
 
 
 def cmd_eval(args) -> int:
-    from cantabile_core import cli, evaluation
+    from cantabile_core import evaluation  # torch and MuJoCo: 4 s
 
-    song = cli._load_song(args.song)
+    song = load_song(args.song)
     try:
         rows = evaluation.evaluate(song, args.checkpoints, taus=args.tau, intensity=args.intensity)
     except evaluation.EvalError as error:
-        raise cli.UsageError(str(error)) from None
+        raise UsageError(str(error)) from None
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
@@ -98,13 +97,13 @@ def cmd_eval(args) -> int:
 
 
 def cmd_intensity_sweep(args) -> int:
-    from cantabile_core import cli, evaluation
+    from cantabile_core import evaluation  # torch and MuJoCo: 4 s
 
-    song = cli._load_song(args.song)
+    song = load_song(args.song)
     try:
         sweep = evaluation.intensity_sweep(song, args.checkpoint)
     except evaluation.EvalError as error:
-        raise cli.UsageError(str(error)) from None
+        raise UsageError(str(error)) from None
     if args.json:
         print(json.dumps(sweep, indent=2))
     else:
