@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cantabile_core import fingering, songs
-from cantabile_core.musicxml import load_musicxml
+from cantabile_core.songs.musicxml import load_musicxml
 
 
 def note(step, octave, duration=4, staff=1, finger=None, chord=False, alter=0):
@@ -108,7 +108,7 @@ def test_bad_scores(tmp_path):
     wide = ATTRS + note("C", 9) + note("G", 0, chord=True)  # MIDI 120 and 19 (A0 is 21, C8 108)
     with pytest.raises(songs.SongError, match="wider than the 88 keys|transpose it by"):
         load_musicxml(write(tmp_path, score([wide]), "wide.musicxml"))
-    from cantabile_core.musicxml import _transposition
+    from cantabile_core.songs.musicxml import _transposition
 
     assert _transposition(19, 103) == 2  # no octave fits; +12 would give 31..115
     assert _transposition(110, 120) == -12 and _transposition(10, 40) == 12

@@ -28,7 +28,7 @@ from note_seq.protobuf import music_pb2
 from robopianist.music import midi_file
 
 from cantabile_core import constants as C
-from cantabile_core.songs import DYNAMIC_LEVELS, MAX_KEYS_AT_ONCE, Song, SongError, check_playable, dynamics_curve
+from cantabile_core.songs.score import DYNAMIC_LEVELS, MAX_KEYS_AT_ONCE, Song, SongError, check_playable, dynamics_curve
 
 SUFFIXES = (".musicxml", ".xml", ".mxl")
 MAX_PER_HAND = 5
