@@ -22,7 +22,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save
 
-from cantabile_core import __version__, kinematic
+from cantabile_core import __version__, kinematic, residual, sac
+from cantabile_core.env import TaskConfig
 from cantabile_core.files import atomic_write_bytes
 
 FORMAT_VERSION = 1
@@ -155,8 +156,6 @@ def check_compatible(config: dict, env) -> None:
 
 
 def build_actor(config: dict, tensors: Dict[str, torch.Tensor], prefix: str, extra_dim: int = 0):
-    from cantabile_core import sac
-
     sac_config = sac.SACConfig(**config["sac"])
     obs_dim, act_dim = int(config["observation"]["dim"]), int(config["action"]["dim"])
     low = config["action"]["low"] if prefix == "base" or not extra_dim else [-1.0] * act_dim
@@ -175,8 +174,6 @@ def task_config(config: dict, intensity: float = 1.0):
     were hidden saw the discovered (OT) assignment in its fingering observation, so it
     plays with `fingering="ot"` even where the song has labels.
     """
-    from cantabile_core.env import TaskConfig
-
     task = {**config["task"], "intensity": intensity, "intensity_randomization": False}
     if str(config.get("fingering", "")).startswith("ot"):
         task["fingering"] = "ot"
@@ -193,8 +190,6 @@ def load_policy(source: Union[Path, Checkpoint], env) -> Callable[[np.ndarray], 
 
 def policy_from(config: dict, tensors: Dict[str, torch.Tensor], env) -> Callable[[np.ndarray], np.ndarray]:
     """The deterministic policy that a checkpoint config and its tensors describe."""
-    from cantabile_core import residual
-
     if config.get("residual"):
         res = config["residual"]
         actor = build_actor(config, tensors, "actor", extra_dim=env.action_dim)

@@ -21,6 +21,7 @@ from gymnasium import spaces
 
 from cantabile_core import constants as C, songs
 from cantabile_core.env import CantabileEnv, TaskConfig
+from cantabile_core.video import FrameRenderer
 
 
 class CantabileGymEnv(gymnasium.Env):
@@ -59,8 +60,6 @@ class CantabileGymEnv(gymnasium.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        from cantabile_core.video import FrameRenderer
-
         if self._renderer is None:
             width, height, camera = self._frame
             self._renderer = FrameRenderer(self.env.physics, (width, height), camera)

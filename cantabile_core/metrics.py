@@ -30,7 +30,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import pretty_midi
 
-from cantabile_core import constants as C
+from cantabile_core import audio, constants as C
 
 N_FFT = 2048
 HOP = 512
@@ -227,8 +227,6 @@ def score_midi(
     performance_audio: Optional[np.ndarray] = None,
 ) -> Dict[str, Optional[float]]:
     """All six metrics (plus onset counts) for a reference and a performance MIDI."""
-    from cantabile_core import audio
-
     if tau <= 0:
         raise ValueError(f"tau must be positive, got {tau}")
     ref_notes, perf_notes = notes_of(reference), notes_of(performance)

@@ -22,8 +22,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-from cantabile_core import checkpoints
+from cantabile_core import checkpoints, constants as C, evaluation, songs
 from cantabile_core.files import atomic_write_bytes
+from cantabile_core.metrics import METRIC_KEYS
 from cantabile_core.protocols import BASE_FRACTION, PROTOCOLS, SWEEP_BASE_OF as BASE_OF, SWEEP_METHODS as METHODS
 
 MAX_ATTEMPTS = 3
@@ -251,9 +252,6 @@ def run_ray(runs: List[Run], root: Path, address: Optional[str] = None, cpus_per
 
 def collect(root: Path) -> List[Dict]:
     """One evaluated row per finished run in the sweep directory (checkpoint at its budget)."""
-    from cantabile_core import evaluation, songs
-    from cantabile_core import constants as C
-
     root = Path(root)
     plan_file = root / "plan.json"
     if not plan_file.exists():
@@ -273,9 +271,6 @@ def tables(rows: List[Dict]) -> Dict:
     """Main table (mean over songs and seeds per method, relative change vs robopianist,
     songs improved on Velocity F1), the tau table, and per-song rows."""
     import numpy as np
-    from cantabile_core import constants as C
-    from cantabile_core.metrics import METRIC_KEYS
-
     methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
     songs_ = sorted({r["song"] for r in rows})
 
@@ -298,8 +293,6 @@ def tables(rows: List[Dict]) -> Dict:
 
 
 def format_report(t: Dict) -> str:
-    from cantabile_core.metrics import METRIC_KEYS
-
     f = lambda v, d=3: "n/a" if v is None else f"{v:.{d}f}"
     out = [f"Main table: mean over {len(t['songs'])} song(s)", ""]
     out.append(f"{'method':<14}" + "".join(f"{k:>15}" for k in METRIC_KEYS) + f"{'songs improved':>16}")

@@ -29,12 +29,13 @@ from typing import Dict, List, Optional, Union
 import numpy as np
 import torch
 
-from cantabile_core import checkpoints, residual
-from cantabile_core import sac as sac_lib
+from cantabile_core import checkpoints, residual, rollout, songs
 from cantabile_core import constants as C
+from cantabile_core import sac as sac_lib
 from cantabile_core.env import CantabileEnv, TaskConfig
 from cantabile_core.files import atomic_write_bytes
 from cantabile_core.protocols import BASE_FRACTION, METHODS, PROTOCOLS
+from cantabile_core.replay import ReplayBuffer
 
 KINEMATIC_BASE = checkpoints.KINEMATIC_BASE
 LEAD_STEPS = 16  # how far simulation may run ahead of the learner
@@ -179,8 +180,6 @@ def resolve_device(name: str) -> torch.device:
 
 
 def load_song(config: TrainConfig):
-    from cantabile_core import songs
-
     song = songs.load(config.song)
     if config.hide_fingering:
         from robopianist.music import midi_file
@@ -447,8 +446,6 @@ class Trainer:
         self._prefetch: Optional["_Prefetcher"] = None
         self.resumed_from: Optional[int] = None
         self.base_at = int(round(config.steps * BASE_FRACTION)) if config.method != "residual" else None
-        from cantabile_core.replay import ReplayBuffer
-
         self._replay_cls = ReplayBuffer
         self._resume()
         if self.buffer is None:
@@ -618,8 +615,6 @@ class Trainer:
 
     def evaluate(self) -> dict:
         """Deterministic rollout from the fixed initial state; F1s without audio."""
-        from cantabile_core import rollout
-
         policy = self.deterministic_policy(self.eval_env)
         result = rollout.rollout(self.eval_env, policy, seed=self.config.seed)
         m = result.metrics(with_audio=False)

@@ -21,7 +21,7 @@ from typing import Callable, Iterator, Optional, Sequence, Tuple
 
 import numpy as np
 
-from cantabile_core import constants as C
+from cantabile_core import audio, constants as C, performance as perf_io
 
 DEFAULT_FPS = 20
 DEFAULT_SIZE = (640, 360)
@@ -215,9 +215,7 @@ def write_mp4(frames, samples: np.ndarray, path: Path, fps: int = DEFAULT_FPS,
     and renamed, so a kill never leaves a half-written file under `path`."""
     import av
 
-    from cantabile_core.audio import SAMPLE_RATE
-
-    sample_rate = sample_rate or SAMPLE_RATE
+    sample_rate = sample_rate or audio.SAMPLE_RATE
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(f".{path.name}.partial")
@@ -251,8 +249,6 @@ def performance_video(env, policy, path: Path, fps: int = DEFAULT_FPS, size=DEFA
                       camera: str = DEFAULT_CAMERA, progress: bool = False, on_frame=None,
                       intensity_schedule: Optional[Sequence[float]] = None, steps: Optional[int] = None) -> dict:
     """Plays, renders and writes the MP4 of one episode; returns what was written."""
-    from cantabile_core import audio, performance as perf_io
-
     frames, steps = record(env, policy, fps, size, camera, progress, on_frame, intensity_schedule, steps)
     samples = audio.render(perf_io.performance_midi(env.task.performance, steps))
     write_mp4(frames, samples, path, fps)

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
 from cantabile_core import checkpoints, songs
+from cantabile_core.evaluation import method_label
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_DIR = REPO_ROOT / "checkpoints"
@@ -263,8 +264,6 @@ class Library:
             config = checkpoints.read_config(path)
         except checkpoints.CheckpointError:
             return None
-        from cantabile_core.evaluation import method_label
-
         method = method_label(config)
         return PolicyEntry(pid, f"{label}: {method}, {config['steps']:,} steps", method, int(config["steps"]), source, path)
 

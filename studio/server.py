@@ -27,6 +27,7 @@ from pydantic import BaseModel
 
 from cantabile_core import audio, checkpoints, constants as C, performance as perf_io, songs
 from cantabile_core.cli.args import positive_int
+from cantabile_core.env import CantabileEnv
 from cantabile_core.protocols import METHODS
 
 from studio.guard import Guard, allowed_hosts, host_name
@@ -88,8 +89,6 @@ class Studio:
         else:
             policy = self.library.policy(name, policy_id)
         if policy.path is not None:  # the task the policy trained in must exist on this song
-            from cantabile_core.env import CantabileEnv
-
             config = checkpoints.read_config(policy.path)
             try:
                 env = CantabileEnv(song, checkpoints.task_config(config))

@@ -14,12 +14,12 @@ import time
 from pathlib import Path
 from typing import Dict, List, Optional
 
+from cantabile_core import evaluation, rollout, songs, video
+
 
 def _export(song_arg: str, policy_source, schedule: List[float], steps: int, fps: int, out: str, conn) -> None:
     """In the child: replay, render, write; progress and the result go back through `conn`."""
     try:
-        from cantabile_core import evaluation, rollout, songs, video
-
         env, policy = rollout.build_policy(policy_source, songs.load(song_arg), schedule[0] if schedule else 1.0)
         with evaluation._one_thread():
             written = video.performance_video(env, policy, Path(out), fps, intensity_schedule=schedule, steps=steps,
