@@ -155,12 +155,15 @@ def check_compatible(config: dict, env) -> None:
         )
 
 
-def build_actor(config: dict, tensors: Dict[str, torch.Tensor], prefix: str, extra_dim: int = 0):
+def build_actor(config: dict, tensors: Dict[str, torch.Tensor], prefix: str, residual_actor: bool = False):
+    """The actor saved under `prefix`: a base or plain policy in the env's action box, or
+    (`residual_actor`) a residual's, in the residual box."""
     sac_config = sac.SACConfig(**config["sac"])
     obs_dim, act_dim = int(config["observation"]["dim"]), int(config["action"]["dim"])
-    low = config["action"]["low"] if prefix == "base" or not extra_dim else [-1.0] * act_dim
-    high = config["action"]["high"] if prefix == "base" or not extra_dim else [1.0] * act_dim
-    actor = sac.Actor(obs_dim, act_dim, low, high, sac_config, None, extra_dim)
+    if residual_actor:
+        actor = residual.residual_actor(obs_dim, act_dim, sac_config)
+    else:
+        actor = sac.Actor(obs_dim, act_dim, config["action"]["low"], config["action"]["high"], sac_config)
     state = {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
     actor.load_state_dict(state)
     actor.eval()
@@ -192,25 +195,13 @@ def policy_from(config: dict, tensors: Dict[str, torch.Tensor], env) -> Callable
     """The deterministic policy that a checkpoint config and its tensors describe."""
     if config.get("residual"):
         res = config["residual"]
-        actor = build_actor(config, tensors, "actor", extra_dim=env.action_dim)
-        mask = np.asarray(res["mask"], dtype=np.float32)
         if res["base"]["method"] == KINEMATIC_BASE:
             check_kinematic_base(res["base"])
-            pianist = kinematic_base(env)
-
-            def base_action(o: torch.Tensor) -> torch.Tensor:
-                return torch.as_tensor(pianist.act()).unsqueeze(0)
+            base = kinematic_base(env)
         else:
-            base_action = build_actor(config, tensors, "base").mean_action
-
-        @torch.no_grad()
-        def policy(observation: np.ndarray) -> np.ndarray:
-            o = torch.as_tensor(observation, dtype=torch.float32).unsqueeze(0)
-            a_base = base_action(o)
-            a_res = actor.mean_action(o, a_base)
-            return residual.compose(a_base[0].numpy(), a_res[0].numpy(), mask, env.action_low, env.action_high, res["alpha"])
-
-        return policy
+            base = build_actor(config, tensors, "base")
+        actor = build_actor(config, tensors, "actor", residual_actor=True)
+        return residual.ResidualPolicy(base, actor, res["mask"], res["alpha"], env.action_low, env.action_high)
     actor = build_actor(config, tensors, "actor")
 
     @torch.no_grad()

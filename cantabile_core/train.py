@@ -204,37 +204,30 @@ class Acting:
         act_dim = env.action_dim
         if self.residual:
             if config.kinematic_base:
-                self.base = checkpoints.kinematic_base(env)
+                base = checkpoints.kinematic_base(env)
             else:
-                self.base = sac_lib.Actor(env.observation_dim, act_dim, env.action_low, env.action_high, config.sac)
-                self.base.load_state_dict(base_state)
-                self.base.eval()
-            self.actor = sac_lib.Actor(env.observation_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), config.sac, None, act_dim)
-            self.mask = residual.action_mask(env.action_names, config.residual_mask)
-            self.alpha = config.residual_alpha
+                base = sac_lib.Actor(env.observation_dim, act_dim, env.action_low, env.action_high, config.sac)
+                base.load_state_dict(base_state)
+                base.eval()
+            self.actor = residual.residual_actor(env.observation_dim, act_dim, config.sac)
+            self.policy = residual.ResidualPolicy(base, self.actor, residual.action_mask(env.action_names, config.residual_mask),
+                                                  config.residual_alpha, env.action_low, env.action_high)
         else:
             self.actor = sac_lib.Actor(env.observation_dim, act_dim, env.action_low, env.action_high, config.sac)
         self.actor.eval()
 
-    @torch.no_grad()
     def base_action(self, obs: np.ndarray) -> Optional[np.ndarray]:
-        if not self.residual:
-            return None
-        if isinstance(self.base, sac_lib.Actor):
-            return self.base.mean_action(torch.as_tensor(obs).unsqueeze(0))[0].numpy()
-        return self.base(obs)  # the kinematic pianist reads the env's state; called once per step
+        return self.policy.base_action(obs) if self.residual else None
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, a_base: Optional[np.ndarray], random: bool, rng: np.random.Generator):
         """Returns (learned action, executed action)."""
         if self.residual:
             if random:
-                a_res = rng.uniform(-1.0, 1.0, self.env.action_dim).astype(np.float32)
+                a_res = rng.uniform(*residual.BOX, self.env.action_dim).astype(np.float32)
             else:
-                o = torch.as_tensor(obs).unsqueeze(0)
-                a_res = self.actor.sample(o, torch.as_tensor(a_base).unsqueeze(0))[0][0].numpy()
-            executed = residual.compose(a_base, a_res, self.mask, self.env.action_low, self.env.action_high, self.alpha)
-            return a_res, executed
+                a_res = self.policy.residual_action(obs, a_base, sample=True)
+            return a_res, self.policy.executed(a_base, a_res)
         if random:
             a = rng.uniform(self.env.action_low, self.env.action_high).astype(np.float32)
         else:
@@ -407,7 +400,7 @@ class Trainer:
         if config.kinematic_base:
             self.base_config = checkpoints.kinematic_base_config(self.song.name)
             extra_dim = env.action_dim
-            low, high = -np.ones(env.action_dim), np.ones(env.action_dim)
+            low, high = residual.box(env.action_dim)
         elif config.method == "residual":
             base = checkpoints.load_checkpoint(config.base)
             checkpoints.check_compatible(base.config, env)
@@ -416,7 +409,7 @@ class Trainer:
             self.base_state = {k[len("actor.") :]: v for k, v in base.tensors.items() if k.startswith("actor.")}
             self.base_config = base.config
             extra_dim = env.action_dim
-            low, high = -np.ones(env.action_dim), np.ones(env.action_dim)
+            low, high = residual.box(env.action_dim)
         else:
             low, high = env.action_low, env.action_high
         layout = env.observation_layout
