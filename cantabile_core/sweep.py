@@ -16,18 +16,16 @@ the ray backend (`pip install .[ray]`).
 
 import json
 import subprocess
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-from cantabile_core import checkpoints, constants as C, evaluation, songs
+from cantabile_core import checkpoints, constants as C, evaluation, launch, songs
 from cantabile_core.files import atomic_write_bytes
 from cantabile_core.metrics import METRIC_KEYS
 from cantabile_core.protocols import BASE_FRACTION, PROTOCOLS, SWEEP_BASE_OF as BASE_OF, SWEEP_METHODS as METHODS
 
-MAX_ATTEMPTS = 3
 
 
 class SweepError(ValueError):
@@ -59,11 +57,8 @@ class Run:
 
     def command(self, root: Path, runs: Dict[str, "Run"], extra: Sequence[str] = ()) -> List[str]:
         method = "residual" if self.method in BASE_OF else self.method
-        cmd = [sys.executable, "-m", "cantabile_core.cli", "train", "--song", self.song, "--method", method,
-               "--steps", str(self.steps), "--seed", str(self.seed), "--no-progress", "--out", str(self.out(root))]
-        if self.depends_on:
-            cmd += ["--base", str(self.base_checkpoint(root, runs))]
-        return cmd + list(extra)
+        return launch.train_command(self.song, method, self.out(root), steps=self.steps, seed=self.seed,
+                                    base=self.base_checkpoint(root, runs), extra=extra)
 
 
 def plan(songs: Sequence[str], methods: Sequence[str], seeds: int, protocol: str = "cpu",
@@ -98,24 +93,12 @@ def plan(songs: Sequence[str], methods: Sequence[str], seeds: int, protocol: str
 
 
 def is_done(run: Run, root: Path) -> bool:
-    out = run.out(root)
-    if not checkpoints.is_checkpoint(out):
-        return False
-    try:
-        return int(checkpoints.load_checkpoint(out).config["steps"]) >= run.steps
-    except checkpoints.CheckpointError:
-        return False
+    return launch.finished(run.out(root), run.steps)
 
 
 def progress_steps(run: Run, root: Path) -> int:
     rows = checkpoints.read_metrics(run.out(root))
     return max((r.get("step", 0) for r in rows), default=0)
-
-
-def _tail(path: Path, lines: int = 20) -> str:
-    if not path.exists():
-        return ""
-    return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
 
 
 @dataclass
@@ -158,11 +141,11 @@ def run_local(runs: List[Run], root: Path, workers: int = 1, extra: Sequence[str
                 del procs[rid]
                 if rc == 0 and is_done(by_id[rid], root):
                     state[rid] = "done"
-                elif attempts[rid] < MAX_ATTEMPTS:
+                elif attempts[rid] < launch.MAX_ATTEMPTS:
                     state[rid] = "waiting"  # retried; the trainer resumes from its checkpoint
                 else:
                     state[rid] = "failed"
-                    status.failed[rid] = _tail(by_id[rid].out(root).parent / f"seed{by_id[rid].seed}.log")
+                    status.failed[rid] = launch.tail(by_id[rid].out(root).parent / f"seed{by_id[rid].seed}.log")
             for rid, s in state.items():
                 dep = by_id[rid].depends_on
                 if s == "waiting" and dep and state[dep] in ("failed", "skipped"):
@@ -170,12 +153,8 @@ def run_local(runs: List[Run], root: Path, workers: int = 1, extra: Sequence[str
             ready = [r for r in runs if state[r.id] == "waiting" and (r.depends_on is None or state[r.depends_on] == "done"
                                                                    or _base_ready(r, root, by_id))]
             for run in ready[: max(workers - len(procs), 0)]:
-                out = run.out(root)
-                out.parent.mkdir(parents=True, exist_ok=True)
-                log = open(out.parent / f"seed{run.seed}.log", "ab")
                 # Same process group as the sweep: killing the sweep's group stops its runs too.
-                procs[run.id] = subprocess.Popen(run.command(root, by_id, extra), stdout=log, stderr=subprocess.STDOUT)
-                log.close()
+                procs[run.id] = launch.start(run.command(root, by_id, extra), run.out(root).parent / f"seed{run.seed}.log")
                 attempts[run.id] = attempts.get(run.id, 0) + 1
                 state[run.id] = "running"
             if time.time() - last_report > report_every_s:
@@ -202,7 +181,7 @@ def _base_ready(run: Run, root: Path, by_id: Dict[str, Run]) -> bool:
 
 
 def run_ray(runs: List[Run], root: Path, address: Optional[str] = None, cpus_per_run: int = 2, gpus_per_run: float = 0.0,
-            extra: Sequence[str] = (), max_retries: int = MAX_ATTEMPTS - 1) -> Status:
+            extra: Sequence[str] = (), max_retries: int = launch.MAX_ATTEMPTS - 1) -> Status:
     """Submits every run as a Ray task; a residual's task takes its baseline's result as an
     argument, so Ray schedules it after the baseline finishes."""
     import ray
@@ -219,10 +198,9 @@ def run_ray(runs: List[Run], root: Path, address: Optional[str] = None, cpus_per
             return run.id
         out = run.out(root)
         out.parent.mkdir(parents=True, exist_ok=True)
-        with open(out.parent / f"seed{run.seed}.log", "ab") as log:
-            rc = subprocess.run(run.command(root, by_id, extra), stdout=log, stderr=subprocess.STDOUT).returncode
+        rc = launch.start(run.command(root, by_id, extra), out.parent / f"seed{run.seed}.log").wait()
         if rc != 0 or not is_done(run, root):
-            raise RuntimeError(f"{run.id} exited with code {rc}:\n{_tail(out.parent / f'seed{run.seed}.log')}")
+            raise RuntimeError(f"{run.id} exited with code {rc}:\n{launch.tail(out.parent / f'seed{run.seed}.log')}")
         return run.id
 
     refs = {}

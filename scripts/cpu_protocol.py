@@ -23,7 +23,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional
 
-RETRIES = 2
+from cantabile_core import checkpoints, launch
+from cantabile_core.protocols import PROTOCOLS
+from cantabile_core.train import core_share
+
+RETRIES = launch.MAX_ATTEMPTS - 1
 LIVE_S = 180  # a training run appends an episode row every 30-45 s at cpu-protocol speed
 
 
@@ -31,7 +35,8 @@ LIVE_S = 180  # a training run appends an episode row every 30-45 s at cpu-proto
 class Run:
     song: str
     name: str
-    args: tuple
+    method: str
+    extra: tuple = ()  # further `cantabile train` arguments
     base: Optional[str] = None  # name of the baseline run whose base snapshot this residual needs
 
     @property
@@ -42,16 +47,16 @@ class Run:
 def protocol() -> List[Run]:
     def methods(song: str) -> List[Run]:
         return [
-            Run(song, "robopianist", ("--method", "robopianist")),
-            Run(song, "e2e", ("--method", "e2e")),
-            Run(song, "residual_e2e", ("--method", "residual"), base="e2e"),
-            Run(song, "residual_rp", ("--method", "residual"), base="robopianist"),
+            Run(song, "robopianist", "robopianist"),
+            Run(song, "e2e", "e2e"),
+            Run(song, "residual_e2e", "residual", base="e2e"),
+            Run(song, "residual_rp", "residual", base="robopianist"),
         ]
 
     return [
         *methods("nocturne"),
-        Run("nocturne", "e2e_ot", ("--method", "e2e", "--hide-fingering")),
-        Run("clair_de_lune", "e2e_ir", ("--method", "e2e", "--intensity-randomization")),  # the studio's policy
+        Run("nocturne", "e2e_ot", "e2e", ("--hide-fingering",)),
+        Run("clair_de_lune", "e2e_ir", "e2e", ("--intensity-randomization",)),  # a policy trained with c drawn per episode
         *methods("clair_de_lune"),
     ]
 
@@ -72,21 +77,13 @@ def plan(song: Optional[str] = None, keys: Optional[List[str]] = None) -> List[R
 
 
 def finished(out: Path) -> bool:
-    config = out / "config.json"
-    if not config.exists():
-        return False
-    c = json.loads(config.read_text())
-    return c["steps"] >= c["budget_steps"]
+    return launch.finished(out)
 
 
 def command(run: Run, runs_dir: Path, threads: int = 1) -> List[str]:
     """The run's `cantabile train` command; `threads` is its learner's share of the cores."""
-    cmd = [sys.executable, "-m", "cantabile_core.cli", "train", "--song", run.song, *run.args,
-           "--protocol", "cpu", "--seed", "0", "--no-progress", "--threads", str(threads),
-           "--out", str(runs_dir / run.key)]
-    if run.base:
-        cmd += ["--base", str(runs_dir / run.song / run.base / "base")]
-    return cmd
+    return launch.train_command(run.song, run.method, runs_dir / run.key, protocol="cpu", seed=0, threads=threads,
+                                base=runs_dir / run.song / run.base / "base" if run.base else None, extra=run.extra)
 
 
 def ready(run: Run, runs_dir: Path) -> bool:
@@ -98,9 +95,6 @@ def progress(run: Run, runs_dir: Path) -> Dict:
     steps logged (the live count; the log is cut back to the saved step on resume), budget,
     recent steps/s, and a state word ("training" while its log was written in the last
     LIVE_S seconds)."""
-    from cantabile_core import checkpoints
-    from cantabile_core.protocols import PROTOCOLS
-
     out = runs_dir / run.key
     budget = PROTOCOLS["cpu"]["residual" if run.base else "baseline"]
     saved = 0
@@ -165,8 +159,6 @@ def main() -> int:
         print(status(runs, args.runs_dir, args.slots))
         return 0
     args.runs_dir.mkdir(parents=True, exist_ok=True)
-    from cantabile_core.train import core_share
-
     threads = core_share(min(args.slots, len(runs)))  # each run's learner an equal share of the cores
     running: Dict[str, subprocess.Popen] = {}
     failures: Dict[str, int] = {}
@@ -207,11 +199,7 @@ def main() -> int:
             if len(running) >= args.slots:
                 break
             if ready(run, args.runs_dir):
-                logfile = args.runs_dir / f"{run.key}.log"
-                logfile.parent.mkdir(parents=True, exist_ok=True)
-                with open(logfile, "ab") as out:
-                    running[run.key] = subprocess.Popen(command(run, args.runs_dir, threads), stdout=out, stderr=subprocess.STDOUT,
-                                                        stdin=subprocess.DEVNULL)
+                running[run.key] = launch.start(command(run, args.runs_dir, threads), args.runs_dir / f"{run.key}.log")
                 log(f"started {run.key} (pid {running[run.key].pid})")
         time.sleep(10)
 

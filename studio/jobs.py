@@ -13,14 +13,13 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import threading
 import time
 import uuid
 from pathlib import Path
 from typing import Dict, List, Optional
 
-from cantabile_core import checkpoints
+from cantabile_core import checkpoints, launch
 from cantabile_core.files import atomic_write_bytes
 from cantabile_core.protocols import MAX_STEPS, METHODS
 from cantabile_core.train import core_share
@@ -57,14 +56,11 @@ def _alive(pid: Optional[int]) -> bool:
         return True
 
 
-def tail(path: Path, lines: int = 30) -> str:
-    if not path.exists():
-        return ""
-    with open(path, "rb") as f:
-        f.seek(0, os.SEEK_END)
-        f.seek(max(f.tell() - 20_000, 0))
-        text = f.read().decode(errors="replace")
-    return "\n".join(text.splitlines()[-lines:])
+LOG_TAIL_LINES = 30  # of a job's log, shown on the page when it ends
+
+
+def tail(path: Path) -> str:
+    return launch.tail(path, LOG_TAIL_LINES)
 
 
 class JobManager:
@@ -96,11 +92,7 @@ class JobManager:
 
     def _finished(self, job: Dict) -> bool:
         """Whether a job's checkpoint reached its budget (how an adopted job's end is judged)."""
-        run = self.dir / job["id"] / "run"
-        try:
-            return checkpoints.read_config(run)["steps"] >= job["steps"]
-        except checkpoints.CheckpointError:
-            return False
+        return launch.finished(self.dir / job["id"] / "run", job["steps"])
 
     def _end(self, job: Dict, error: Optional[str] = None, **fields) -> None:
         """Records a job's end: done without an error, failed with it (and its log's tail)."""
@@ -222,28 +214,21 @@ class JobManager:
         return core_share(self.max_running, reserved=1)
 
     def _command(self, job: Dict) -> List[str]:
-        cmd = [sys.executable, "-m", "cantabile_core.cli", "train", "--song", job["song_arg"], "--method", job["method"],
-               "--steps", str(job["steps"]), "--seed", str(job["seed"]), "--no-progress",
-               "--threads", str(self.learner_threads()),
-               "--eval-every", str(max(min(10_000, job["steps"] // 4), 1)),
-               "--checkpoint-every", str(max(min(25_000, job["steps"] // 2), 1)),
-               "--out", str(self.dir / job["id"] / "run")]
+        extra = ["--eval-every", str(max(min(10_000, job["steps"] // 4), 1)),
+                 "--checkpoint-every", str(max(min(25_000, job["steps"] // 2), 1))]
         if job["steps"] < 20_000:
-            cmd += ["--warmup", str(max(job["steps"] // 5, 1))]  # short jobs learn within their budget
+            extra += ["--warmup", str(max(job["steps"] // 5, 1))]  # short jobs learn within their budget
         if job["intensity_randomization"]:
-            cmd.append("--intensity-randomization")
-        if job["base"]:
-            cmd += ["--base", job["base"]]
-        return cmd
+            extra.append("--intensity-randomization")
+        return launch.train_command(job["song_arg"], job["method"], self.dir / job["id"] / "run", steps=job["steps"],
+                                    seed=job["seed"], base=job["base"] or None, threads=self.learner_threads(), extra=extra)
 
     def _schedule(self) -> None:
         with self.lock:
             running = [j for j in self._all() if j["status"] == "running"]
             queued = sorted((j for j in self._all() if j["status"] == "queued"), key=lambda j: j["created"])
             for job in queued[: max(self.max_running - len(running), 0)]:
-                log = open(self.dir / job["id"] / "train.log", "ab")
-                proc = subprocess.Popen(self._command(job), stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-                log.close()
+                proc = launch.start(self._command(job), self.dir / job["id"] / "train.log", own_session=True)
                 self._procs[job["id"]] = proc
                 job.update(status="running", started=time.time(), pid=proc.pid)
                 self._write(job)

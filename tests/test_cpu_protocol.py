@@ -5,8 +5,9 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
-from cantabile_core import cli, protocols, train
+from cantabile_core import checkpoints, cli, protocols, train
 
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("cpu_protocol", ROOT / "scripts" / "cpu_protocol.py")
@@ -47,9 +48,12 @@ def test_ready_and_finished(tmp_path):
     assert cpu_protocol.ready(residual, tmp_path)
     out = tmp_path / "nocturne" / "e2e"
     assert not cpu_protocol.finished(out)
-    (out / "config.json").write_text(json.dumps({"steps": 150_000, "budget_steps": 275_000}))
-    assert not cpu_protocol.finished(out)
     (out / "config.json").write_text(json.dumps({"steps": 275_000, "budget_steps": 275_000}))
+    assert not cpu_protocol.finished(out)  # a config without its weights is no checkpoint
+    weights = {"actor.w": torch.zeros(1)}
+    checkpoints.save_checkpoint(out, {"steps": 150_000, "budget_steps": 275_000}, weights)
+    assert not cpu_protocol.finished(out)
+    checkpoints.save_checkpoint(out, {"steps": 275_000, "budget_steps": 275_000}, weights)
     assert cpu_protocol.finished(out)
 
 
