@@ -23,7 +23,7 @@ For empty sets: precision is 1 when nothing was executed and nothing was expecte
 else 0 with nothing executed; recall likewise; F1 = 0 when precision + recall = 0.
 """
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -203,19 +203,6 @@ def audio_metrics(reference_audio: np.ndarray, performance_audio: np.ndarray, sa
 # --- All six -------------------------------------------------------------------------
 
 
-@dataclass
-class Metrics:
-    note_f1: float
-    onset_f1: float
-    velocity_mae: Optional[float]
-    velocity_f1: float
-    mel_l2: float
-    loudness_corr: Optional[float]
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
 METRIC_KEYS = ("note_f1", "onset_f1", "velocity_mae", "velocity_f1", "mel_l2", "loudness_corr")
 
 
@@ -238,8 +225,3 @@ def score_midi(
         performance_audio = audio.render(performance)
     result.update(audio_metrics(reference_audio, performance_audio, audio.SAMPLE_RATE))
     return result
-
-
-def velocity_f1_table(reference, performance, taus: Sequence[float] = C.TAU_TABLE) -> Dict[str, float]:
-    ref, perf = onsets_of(notes_of(reference)), onsets_of(notes_of(performance))
-    return {f"velocity_f1@{tau:g}": onset_metrics(ref, perf, tau)["velocity_f1"] for tau in taus}

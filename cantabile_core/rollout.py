@@ -102,14 +102,11 @@ def rollout(
     env: CantabileEnv,
     policy: Policy,
     seed: int = 0,
-    intensity: Optional[float] = None,
     on_step: Optional[Callable[[CantabileEnv, object], None]] = None,
 ) -> RolloutResult:
-    """Plays one full episode from the seeded initial state."""
+    """Plays one full episode from the seeded initial state (at the env's intensity);
+    `on_step(env, step_result)` sees each step as it is played (diagnostics)."""
     observation = env.reset(seed=seed)
-    if intensity is not None:
-        env.set_intensity(intensity)
-        observation = env.observation()
     key_states: List[np.ndarray] = []
     total, terms = 0.0, {}
     while True:
