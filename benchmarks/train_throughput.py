@@ -27,7 +27,7 @@ import time
 import numpy as np
 import torch
 
-from cantabile_core import sac, train
+from cantabile_core import hardware, sac, train
 
 
 def make_update(options: sac.LearnerOptions, obs_dim: int, act_dim: int, sparse, batch: int, threads: int = 1):
@@ -77,7 +77,7 @@ def main() -> None:
 
     env = make_env(args.song)
     sparse = train.Trainer._sparse_columns(env.observation_layout)
-    bf16 = sac.native_bf16(torch.device("cpu"))
+    bf16 = hardware.native_bf16(torch.device("cpu"))
     cores = os.cpu_count() or 1
     print(f"bf16 matmuls native: {bf16}; cores: {cores}", flush=True)
     variants = {  # name: (learner options, concurrent simulation, learner threads)

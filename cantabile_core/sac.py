@@ -22,7 +22,8 @@ the plain version (fp32, two separate critic MLPs, one Adam over everything, den
 first layers) and the fast one (an ensemble critic as one batched matmul, fused Adam per
 network, bf16 autocast where the hardware has bf16 matmuls, and the first layer applied
 to the sparse look-ahead inputs as a sum of the weight columns of their non-zero entries)
-compute the same function; `tests/test_sac.py` checks they agree. Under torch.compile
+compute the same function (the fast layers are in `layers.py`); `tests/test_sac.py`
+checks they agree. Under torch.compile
 (long runs) the first layer is one dense matmul instead: on AMX that beats gathering
 non-zeros, and the learner's saved state is the same in either layout.
 """
@@ -36,36 +37,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
-
-
-def cpu_info(path: str = "/proc/cpuinfo") -> Dict[str, object]:
-    """The first processor's model name and flags from a Linux cpuinfo file (empty where
-    there is none)."""
-    info: Dict[str, object] = {"model": None, "flags": []}
-    try:
-        with open(path) as cpuinfo:
-            for line in cpuinfo:
-                key, _, value = line.partition(":")
-                key = key.strip()
-                if key == "model name" and info["model"] is None:
-                    info["model"] = value.strip()
-                elif key == "flags":
-                    info["flags"] = value.split()
-                    break
-    except OSError:
-        pass
-    return info
-
-
-def native_bf16(device: torch.device, cpuinfo: str = "/proc/cpuinfo") -> bool:
-    """Whether bf16 matmuls run natively on `device`: a CUDA device that supports them, or
-    a CPU with AMX or AVX512-BF16. Elsewhere autocast emulates bf16 and costs more than
-    fp32: 198 against 95 ms per update on a Skylake Xeon without either."""
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    return any(flag in cpu_info(cpuinfo)["flags"] for flag in BF16_CPU_FLAGS)
-
+from cantabile_core import learner_state
+from cantabile_core.layers import EnsembleLayerNorm, EnsembleLinear, InputLayer, ObservationSplit
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # keeps exp(log_std) in a numerically sane range.
 TANH_EPS = 1e-6  # guards log(1 - tanh^2) at the box edges.
@@ -135,170 +108,7 @@ class LearnerOptions:
         return cls(fused_critic=False, separate_optimizers=False, bf16=False, sparse_first_layer=False)
 
 
-# --- Sparse-aware input layer --------------------------------------------------------
-
-
-@dataclass
-class SparseBatch:
-    """An observation batch split into dense columns and the non-zeros of sparse ones."""
-
-    dense: torch.Tensor  # (B, n_dense)
-    indices: torch.Tensor  # (nnz,) column index within the sparse block
-    values: torch.Tensor  # (nnz,)
-    offsets: torch.Tensor  # (B,) start of each row in indices
-    full: torch.Tensor  # (B, obs_dim), for the plain path
-    sparse_block: torch.Tensor  # (B, n_sparse): the sparse columns, for the weight gradient
-
-
-class ObservationSplit:
-    """Which observation columns are sparse (look-ahead goals) and which dense."""
-
-    def __init__(self, obs_dim: int, sparse_columns: Sequence[int], device: str = "cpu"):
-        self.obs_dim = obs_dim
-        sparse = np.zeros(obs_dim, dtype=bool)
-        sparse[np.asarray(list(sparse_columns), dtype=np.int64)] = True
-        self.sparse_idx = torch.as_tensor(np.flatnonzero(sparse), device=device)
-        self.dense_idx = torch.as_tensor(np.flatnonzero(~sparse), device=device)
-
-    def split(self, obs: torch.Tensor) -> SparseBatch:
-        sparse = obs.index_select(1, self.sparse_idx)
-        rows, cols = torch.nonzero(sparse, as_tuple=True)
-        counts = torch.bincount(rows, minlength=obs.shape[0])
-        offsets = torch.zeros(obs.shape[0], dtype=torch.long, device=obs.device)
-        offsets[1:] = torch.cumsum(counts, 0)[:-1]
-        return SparseBatch(obs.index_select(1, self.dense_idx), cols, sparse[rows, cols], offsets, obs, sparse)
-
-
-class _SparseRows(torch.autograd.Function):
-    """sum_j x_j W[j] over each row's non-zeros x_j (an embedding bag), with a backward
-    that forms dL/dW = X^T dL/dY as one matmul on the block of sparse columns (bf16 under
-    autocast) instead of the embedding bag's scatter-add, which costs ten times as much
-    here. The look-ahead's entries are targets, never learned, so X gets no gradient."""
-
-    @staticmethod
-    def forward(ctx, obs: "SparseBatch", weight: torch.Tensor) -> torch.Tensor:
-        ctx.save_for_backward(obs.sparse_block)
-        ctx.weight_dtype = weight.dtype
-        ctx.low_precision = torch.is_autocast_enabled(weight.device.type)  # backward runs outside the autocast
-        return F.embedding_bag(obs.indices, weight, obs.offsets, mode="sum", per_sample_weights=obs.values)
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor):
-        (block,) = ctx.saved_tensors
-        if ctx.low_precision:
-            block, grad = block.to(torch.bfloat16), grad.to(torch.bfloat16)
-        return None, (block.t() @ grad.to(block.dtype)).to(ctx.weight_dtype)
-
-
-class InputLayer(nn.Module):
-    """y = W [s, x] + b for `members` networks at once.
-
-    Without a split the weight is one (members, in, out) tensor. With a split, the dense
-    columns (and x) keep a (members, n_dense + n_x, out) block, and the sparse columns a
-    (n_sparse, members * out) table whose rows are summed, weighted by the non-zero
-    inputs, in an embedding bag: sum_j x_j W[j], exact, and it skips the look-ahead's zeros.
-    """
-
-    learner_form = False
-    """Dense layout only: multiply the observation and x separately, all members in one
-    matmul. The same mathematics as [s, x] W, but the gradient skips the (B, obs_dim)
-    input gradient nobody needs and the batch is not copied per member; it rounds
-    differently, so only the learner's own networks use it, and acting networks
-    (evaluation, the studio) keep the form the shipped results were computed with."""
-
-    def __init__(self, obs_dim: int, extra_dim: int, out_dim: int, members: int, split: Optional[ObservationSplit]):
-        super().__init__()
-        self.members, self.out_dim, self.split, self.obs_dim = members, out_dim, split, obs_dim
-        in_dim = obs_dim + extra_dim
-        bound = 1.0 / math.sqrt(in_dim)
-        full = torch.empty(members, in_dim, out_dim).uniform_(-bound, bound)
-        self.bias = nn.Parameter(torch.empty(members, 1, out_dim).uniform_(-bound, bound))
-        if split is None:
-            self.weight = nn.Parameter(full)
-        else:
-            self.dense_weight = nn.Parameter(torch.empty(members, in_dim - len(split.sparse_idx), out_dim))
-            self.sparse_weight = nn.Parameter(torch.empty(len(split.sparse_idx), members * out_dim))
-            self.load_full_weight(full)
-
-    def join(self, dense: torch.Tensor, sparse: torch.Tensor) -> torch.Tensor:
-        """(members, in, out) from the split layout's two blocks: of the weight, or of any
-        tensor shaped like it (Adam's moments)."""
-        n_dense = len(self.split.dense_idx)
-        full = torch.empty(self.members, self.obs_dim + dense.shape[1] - n_dense, self.out_dim,
-                           dtype=dense.dtype, device=dense.device)
-        full[:, self.split.dense_idx] = dense[:, :n_dense]
-        full[:, self.obs_dim :] = dense[:, n_dense:]
-        full[:, self.split.sparse_idx] = sparse.view(-1, self.members, self.out_dim).permute(1, 0, 2)
-        return full
-
-    def part(self, full: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        """The inverse of `join`: (dense block, sparse table)."""
-        dense = torch.cat([full[:, self.split.dense_idx], full[:, self.obs_dim :]], dim=1)
-        sparse = full[:, self.split.sparse_idx].permute(1, 0, 2).reshape(len(self.split.sparse_idx), -1)
-        return dense, sparse
-
-    def full_weight(self) -> torch.Tensor:
-        """The (members, in, out) weight, whatever the layout."""
-        if self.split is None:
-            return self.weight.detach()
-        return self.join(self.dense_weight.detach(), self.sparse_weight.detach())
-
-    @torch.no_grad()
-    def load_full_weight(self, full: torch.Tensor) -> None:
-        if self.split is None:
-            self.weight.copy_(full)
-            return
-        dense, sparse = self.part(full)
-        self.dense_weight.copy_(dense)
-        self.sparse_weight.copy_(sparse)
-
-    def forward(self, obs, extra: Optional[torch.Tensor] = None) -> torch.Tensor:
-        """obs: a tensor (B, obs_dim) or a SparseBatch; extra: (B, n_x). Returns (members, B, out)."""
-        if self.split is not None:
-            if not isinstance(obs, SparseBatch):
-                obs = self.split.split(obs)
-            inputs = obs.dense if extra is None else torch.cat([obs.dense, extra], dim=1)
-            y = torch.matmul(inputs.unsqueeze(0), self.dense_weight) + self.bias
-            bag = _SparseRows.apply(obs, self.sparse_weight)
-            return y + bag.view(-1, self.members, self.out_dim).transpose(0, 1).to(y.dtype)
-        x = obs.full if isinstance(obs, SparseBatch) else obs
-        if self.learner_form:
-            y = _members_matmul(x, self.weight[:, : self.obs_dim])
-            if extra is not None:
-                y = y + _members_matmul(extra, self.weight[:, self.obs_dim :])
-            return y + self.bias
-        if extra is not None:
-            x = torch.cat([x, extra], dim=1)
-        return torch.matmul(x.unsqueeze(0), self.weight) + self.bias
-
-
-def _members_matmul(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """x (B, n) times each member's w[m] (n, out), as one (B, n) x (n, m * out) matmul."""
-    members, n, out = w.shape
-    return (x @ w.permute(1, 0, 2).reshape(n, members * out)).view(-1, members, out).permute(1, 0, 2)
-
-
-class EnsembleLinear(nn.Module):
-    def __init__(self, in_dim: int, out_dim: int, members: int):
-        super().__init__()
-        bound = 1.0 / math.sqrt(in_dim)
-        self.weight = nn.Parameter(torch.empty(members, in_dim, out_dim).uniform_(-bound, bound))
-        self.bias = nn.Parameter(torch.empty(members, 1, out_dim).uniform_(-bound, bound))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.baddbmm(self.bias, x, self.weight)
-
-
-class EnsembleLayerNorm(nn.Module):
-    """LayerNorm with its own affine parameters for each ensemble member."""
-
-    def __init__(self, dim: int, members: int):
-        super().__init__()
-        self.weight = nn.Parameter(torch.ones(members, 1, dim))
-        self.bias = nn.Parameter(torch.zeros(members, 1, dim))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.layer_norm(x, x.shape[-1:]) * self.weight + self.bias
+# --- Networks ------------------------------------------------------------------------
 
 
 class MLP(nn.Module):
@@ -373,44 +183,6 @@ class Critics(nn.Module):
         if self.fused:
             return self.nets[0](obs, action)[..., 0].float()
         return torch.cat([net(obs, action)[..., 0] for net in self.nets], dim=0).float()
-
-
-def copy_weights(source: nn.Module, target: nn.Module) -> None:
-    """Copies weights between fused and plain, sparse and dense networks (same mathematics).
-
-    Every parameter's leading dimension is the ensemble member, so members are
-    concatenated or split along it; input layers go through their full (members, in, out) weight.
-    """
-    src_nets, dst_nets = _nets(source), _nets(target)
-    with torch.no_grad():
-        full = torch.cat([net.input.full_weight() for net in src_nets], 0)
-        bias = torch.cat([net.input.bias for net in src_nets], 0)
-        start = 0
-        for net in dst_nets:
-            n = net.input.members
-            net.input.load_full_weight(full[start : start + n])
-            net.input.bias.copy_(bias[start : start + n])
-            start += n
-        src_rest = [[p for name, p in net.named_parameters() if not name.startswith("input.")] for net in src_nets]
-        dst_rest = [[p for name, p in net.named_parameters() if not name.startswith("input.")] for net in dst_nets]
-        for slot_src, slot_dst in zip(zip(*src_rest), zip(*dst_rest)):
-            value = torch.cat(list(slot_src), 0)
-            start = 0
-            for p in slot_dst:
-                p.copy_(value[start : start + p.shape[0]])
-                start += p.shape[0]
-
-
-def export_actor_state(actor: "Actor") -> Dict[str, torch.Tensor]:
-    """The actor's state in the plain dense layout, whatever layout it trains in."""
-    state = {k: v.detach().cpu().clone() for k, v in actor.state_dict().items() if not k.startswith("net.input.")}
-    state["net.input.weight"] = actor.net.input.full_weight().cpu().clone()
-    state["net.input.bias"] = actor.net.input.bias.detach().cpu().clone()
-    return state
-
-
-def _nets(module: nn.Module):
-    return list(module.nets) if isinstance(module, Critics) else [module.net]
 
 
 # --- The learner ---------------------------------------------------------------------
@@ -571,7 +343,7 @@ class SACLearner:
             return self.actor.mean_action(o, e)[0].cpu().numpy()
         return self.actor.sample(o, e)[0][0].cpu().numpy()
 
-    # State.
+    # State (learner_state.py).
 
     def _modules(self) -> Dict[str, nn.Module]:
         return {"actor": self.actor, "critic": self.critic, "target_critic": self.target_critic}
@@ -583,131 +355,8 @@ class SACLearner:
         return owners
 
     def state_tensors(self) -> Dict[str, torch.Tensor]:
-        """Every tensor needed to resume: networks, optimiser moments, temperature.
-
-        The first layers (weights and their Adam moments) are stored in the plain
-        (members, in, out) layout whatever layout this learner trains in, so a state saved
-        by the eager (sparse) learner resumes in the compiled (dense) one and back.
-        """
-        out = {"state_format": torch.tensor([STATE_FORMAT])}
-        for prefix, module in self._modules().items():
-            for k, v in _join_inputs(module, module.state_dict()).items():
-                out[f"{prefix}.{k}"] = v
-        out["log_alpha"] = self.log_alpha.detach().reshape(1)
-        owners, modules = self._owners(), self._modules()
-        for opt_name, opt in self.optimizers.items():
-            moments: Dict[str, Dict[str, Dict[str, torch.Tensor]]] = {}  # network -> moment -> {param: tensor}
-            for group in opt.param_groups:
-                for param in group["params"]:
-                    prefix, name = owners[id(param)]
-                    for k, v in opt.state.get(param, {}).items():
-                        if k == "step":  # every parameter of one optimiser steps together
-                            out[f"optim.{opt_name}.step"] = v.detach().clone() if torch.is_tensor(v) else torch.tensor(v)
-                        else:
-                            moments.setdefault(prefix, {}).setdefault(k, {})[name] = v
-            for prefix, by_kind in moments.items():
-                for k, values in by_kind.items():
-                    joined = _join_inputs(modules[prefix], values) if prefix in modules else values
-                    for name, v in joined.items():
-                        out[f"optim.{opt_name}.{_key(prefix, name)}.{k}"] = v.detach().clone()
-        out["updates"] = torch.tensor([self.updates], dtype=torch.int64)
-        return out
+        """Every tensor needed to resume (`learner_state.state_tensors`)."""
+        return learner_state.state_tensors(self)
 
     def load_state_tensors(self, tensors: Dict[str, torch.Tensor]) -> None:
-        """Loads `state_tensors()` output, or a legacy state (saved before the layout-free
-        format: moments by parameter index, first layers in the layout they trained in,
-        which must then be this learner's)."""
-        legacy = is_legacy_state(tensors)
-        if not legacy and int(tensors["state_format"][0]) != STATE_FORMAT:
-            raise ValueError(f"learner state format {int(tensors['state_format'][0])}; this version reads {STATE_FORMAT}")
-        modules = self._modules()
-        for prefix, module in modules.items():
-            state = {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
-            module.load_state_dict(_part_inputs(module, state))  # a legacy state has nothing to part
-        with torch.no_grad():
-            self.log_alpha.copy_(tensors["log_alpha"][0])
-        for opt_name, opt in self.optimizers.items():
-            state = opt.state_dict()
-            moments = _moments_by_index(tensors, opt_name) if legacy else self._moments_by_name(tensors, opt_name, opt)
-            state["state"] = _shaped_like(moments, [p for group in opt.param_groups for p in group["params"]])
-            opt.load_state_dict(state)
-        self.updates = int(tensors["updates"][0])
-
-    def _moments_by_name(self, tensors, opt_name: str, opt) -> Dict[int, Dict[str, torch.Tensor]]:
-        """Adam's per-parameter state for `opt`, from the layout-free keys."""
-        step = tensors.get(f"optim.{opt_name}.step")
-        if step is None:  # never stepped
-            return {}
-        modules, owners = self._modules(), self._owners()
-        by_network: Dict[str, Dict[str, Dict[str, torch.Tensor]]] = {}
-        head = f"optim.{opt_name}."
-        for key, v in tensors.items():
-            if key.startswith(head) and key != head + "step":
-                rest, k = key[len(head) :].rsplit(".", 1)
-                prefix, _, name = rest.partition(".")
-                by_network.setdefault(prefix, {}).setdefault(k, {})[name] = v
-        parted = {prefix: {k: (_part_inputs(modules[prefix], vals) if prefix in modules else vals)
-                           for k, vals in by_kind.items()} for prefix, by_kind in by_network.items()}
-        per_param = {}
-        for idx, param in enumerate(p for group in opt.param_groups for p in group["params"]):
-            prefix, name = owners[id(param)]
-            per_param[idx] = {"step": step.clone(), **{k: vals[name] for k, vals in parted[prefix].items()}}
-        return per_param
-
-
-def _shaped_like(per_param: Dict[int, Dict[str, torch.Tensor]], params) -> Dict[int, Dict[str, torch.Tensor]]:
-    """Adam moments in their parameter's shape, and its step a scalar. Legacy states kept
-    the temperature's moments and step as 1-element vectors (log alpha was one then);
-    Adam's update cannot broadcast those onto the scalar log alpha."""
-    shaped = {}
-    for idx, moments in per_param.items():
-        shape = params[idx].shape
-        shaped[idx] = {k: (v.reshape(()) if k == "step" else v.reshape(shape)) for k, v in moments.items()}
-    return shaped
-
-
-def _moments_by_index(tensors, opt_name: str) -> Dict[int, Dict[str, torch.Tensor]]:
-    """Adam's per-parameter state for optimiser `opt_name`, from a legacy state's keys."""
-    prefix = f"optim.{opt_name}."
-    per_param: Dict[int, Dict[str, torch.Tensor]] = {}
-    for k, v in tensors.items():
-        if k.startswith(prefix):
-            idx, field_name = k[len(prefix) :].split(".", 1)
-            per_param.setdefault(int(idx), {})[field_name] = v
-    return per_param
-
-
-STATE_FORMAT = 2  # 2: layout-free (first layers joined, moments by parameter name)
-
-
-def is_legacy_state(tensors: Dict[str, torch.Tensor]) -> bool:
-    return "state_format" not in tensors
-
-
-def _key(prefix: str, name: str) -> str:
-    return f"{prefix}.{name}" if name else prefix
-
-
-def _input_layers(module: nn.Module):
-    for name, sub in module.named_modules():
-        if isinstance(sub, InputLayer) and sub.split is not None:
-            yield (f"{name}." if name else ""), sub
-
-
-def _join_inputs(module: nn.Module, state: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
-    """A dict keyed like `module`'s parameters (weights, or Adam moments) with each split
-    first layer's two blocks replaced by its plain `weight`."""
-    state = dict(state)
-    for p, layer in _input_layers(module):
-        if p + "dense_weight" in state:
-            state[p + "weight"] = layer.join(state.pop(p + "dense_weight"), state.pop(p + "sparse_weight"))
-    return state
-
-
-def _part_inputs(module: nn.Module, state: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
-    """The inverse of `_join_inputs`, for loading into `module`'s layout."""
-    state = dict(state)
-    for p, layer in _input_layers(module):
-        if p + "weight" in state:
-            state[p + "dense_weight"], state[p + "sparse_weight"] = (t.contiguous() for t in layer.part(state.pop(p + "weight")))
-    return state
+        learner_state.load_state_tensors(self, tensors)

@@ -29,7 +29,7 @@ from typing import Dict, List, Optional, Union
 import numpy as np
 import torch
 
-from cantabile_core import checkpoints, residual, rollout, songs
+from cantabile_core import checkpoints, hardware, layers, learner_state, residual, rollout, songs
 from cantabile_core import constants as C
 from cantabile_core import sac as sac_lib
 from cantabile_core.env import CantabileEnv, TaskConfig
@@ -47,7 +47,7 @@ COMPILE_MIN_STEPS = 20_000
 def _use_bf16(config: "TrainConfig", device: torch.device) -> bool:
     if config.bf16 != "auto":
         return config.bf16 == "on"
-    return sac_lib.native_bf16(device)
+    return hardware.native_bf16(device)
 
 
 def core_share(runs: int = 1, reserved: int = 0) -> int:
@@ -112,7 +112,7 @@ class TrainConfig:
     compiler, for runs of at least COMPILE_MIN_STEPS, where the compile time pays back)"""
     bf16: str = "auto"
     """on | off | auto: bf16 autocast in the learner (auto: where the device has native
-    bf16 matmuls, `sac.native_bf16`; emulated bf16 is slower than fp32)"""
+    bf16 matmuls, `hardware.native_bf16`; emulated bf16 is slower than fp32)"""
     sac: sac_lib.SACConfig = field(default_factory=sac_lib.SACConfig)
     learner: sac_lib.LearnerOptions = field(default_factory=sac_lib.LearnerOptions)
 
@@ -480,7 +480,7 @@ class Trainer:
             "sac": cfg.sac.to_dict(),
             "residual": None,
             "device": str(self.device),
-            "host": {"cpus": os.cpu_count(), "machine": platform.machine(), "cpu_model": sac_lib.cpu_info()["model"],
+            "host": {"cpus": os.cpu_count(), "machine": platform.machine(), "cpu_model": hardware.cpu_info()["model"],
                      "gpu": torch.cuda.get_device_name(self.device) if self.device.type == "cuda" else None},
             "learner": {"bf16": cfg.learner.bf16, "compiled": cfg.learner.compile, "threads": learner_threads(cfg)},
             "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -499,7 +499,7 @@ class Trainer:
         return config
 
     def policy_tensors(self) -> Dict[str, torch.Tensor]:
-        tensors = {f"actor.{k}": v for k, v in sac_lib.export_actor_state(self.learner.actor).items()}
+        tensors = {f"actor.{k}": v for k, v in layers.export_actor_state(self.learner.actor).items()}
         if self.base_state is not None:
             tensors.update({f"base.{k}": v for k, v in self.base_state.items()})
         return tensors
@@ -549,7 +549,7 @@ class Trainer:
             except checkpoints.CheckpointError as error:
                 raise TrainError(f"{self.out}: cannot resume: {error}") from None
         tensors = load_file(str(state_dir / "learner.safetensors"))
-        if sac_lib.is_legacy_state(tensors):
+        if learner_state.is_legacy_state(tensors):
             # Saved before the layout-free format, in the layout it trained in (the sparse
             # one, compiled or not): read it into that layout, then carry it over.
             legacy = self._new_learner(replace(self.config.learner, compile=False))
@@ -697,7 +697,7 @@ class Trainer:
     def _run_sequential(self, bar) -> None:
         sim = Simulator(self.config, 0, self.base_state, self.worker_episodes.get(0, 0))
         while self._running():
-            sim.acting.actor.load_state_dict(sac_lib.export_actor_state(self.learner.actor))
+            sim.acting.actor.load_state_dict(layers.export_actor_state(self.learner.actor))
             previous = self.steps
             self._add(sim.step(random=not self._learning_started()))
             self._learn()
@@ -707,7 +707,7 @@ class Trainer:
     def _run_concurrent(self, bar) -> None:
         cfg = self.config
         ctx = mp.get_context("spawn")
-        shared = {k: v.clone().share_memory_() for k, v in sac_lib.export_actor_state(self.learner.actor).items()}
+        shared = {k: v.clone().share_memory_() for k, v in layers.export_actor_state(self.learner.actor).items()}
         version, lock = ctx.Value("q", 1 if self._learning_started() else 0), ctx.Lock()
         allowed, produced = ctx.Value("q", 0), ctx.Value("q", self.steps)
         out_queue, stop = ctx.Queue(), ctx.Event()
@@ -740,7 +740,7 @@ class Trainer:
                     updates_since_sync += self.learner.updates - before
                     if updates_since_sync >= 25 or (version.value == 0 and self._learning_started()):
                         with lock:
-                            for k, v in sac_lib.export_actor_state(self.learner.actor).items():
+                            for k, v in layers.export_actor_state(self.learner.actor).items():
                                 shared[k].copy_(v)
                             version.value += 1
                         updates_since_sync = 0

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from cantabile_core import sac
+from cantabile_core import hardware, layers, learner_state, sac
 
 
 class PointMass:
@@ -84,7 +84,7 @@ def test_fast_learner_matches_plain(bf16, compiled):
     plain = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim),
                            options=sac.LearnerOptions.plain(), sparse_columns=sparse, seed=2)
     for a, b in ((fast.actor, plain.actor), (fast.critic, plain.critic), (fast.target_critic, plain.target_critic)):
-        sac.copy_weights(a, b)
+        layers.copy_weights(a, b)
     batch = _random_batch(obs_dim, act_dim, sparse)
     tol = 5e-2 if bf16 else 1e-5
     with torch.no_grad():
@@ -104,8 +104,8 @@ def test_fast_learner_matches_plain(bf16, compiled):
         loss_plain = plain.update(batch)
         for key in ("losses/qf_loss", "losses/actor_loss", "losses/alpha"):
             assert loss_fast[key] == pytest.approx(loss_plain[key], rel=tol, abs=tol), key
-    exported = sac.export_actor_state(fast.actor)
-    reference = sac.export_actor_state(plain.actor)
+    exported = layers.export_actor_state(fast.actor)
+    reference = layers.export_actor_state(plain.actor)
     for k in reference:
         assert torch.allclose(exported[k], reference[k], atol=tol * 0.1 + 1e-4), k
 
@@ -174,8 +174,8 @@ def test_learner_state_resumes_across_first_layer_layouts(source_sparse):
         losses.append(learner.update(batch))
     for key in ("losses/qf_loss", "losses/actor_loss", "losses/alpha"):
         assert losses[0][key] == pytest.approx(losses[1][key], rel=1e-5, abs=1e-6), key
-    for k, v in sac.export_actor_state(source.actor).items():
-        assert torch.allclose(v, sac.export_actor_state(target.actor)[k], atol=1e-6), k
+    for k, v in layers.export_actor_state(source.actor).items():
+        assert torch.allclose(v, layers.export_actor_state(target.actor)[k], atol=1e-6), k
 
 
 def test_legacy_learner_state_still_loads_in_its_own_layout():
@@ -183,7 +183,7 @@ def test_legacy_learner_state_still_loads_in_its_own_layout():
     options = sac.LearnerOptions(bf16=False)
     source = _trained_learner(options, sparse)
     legacy = _legacy_state(source)
-    assert sac.is_legacy_state(legacy) and not sac.is_legacy_state(source.state_tensors())
+    assert learner_state.is_legacy_state(legacy) and not learner_state.is_legacy_state(source.state_tensors())
     target = _trained_learner(options, sparse, seed=5, updates=0)
     target.load_state_tensors(legacy)
     a, b = source.state_tensors(), target.state_tensors()
@@ -202,7 +202,7 @@ def test_sparse_learner_acts_on_plain_observations():
     obs_dim, act_dim, sparse = 40, 5, list(range(0, 30))
     learner = _trained_learner(sac.LearnerOptions(bf16=False), sparse, updates=0)
     plain = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), options=sac.LearnerOptions.plain(), seed=2)
-    sac.copy_weights(learner.actor, plain.actor)
+    layers.copy_weights(learner.actor, plain.actor)
     obs = _random_batch(obs_dim, act_dim, sparse).obs[0].numpy()
     assert np.allclose(learner.act(obs, deterministic=True), plain.act(obs, deterministic=True), atol=1e-5)
 
@@ -215,7 +215,7 @@ def test_native_bf16_reads_the_cpu_flags(tmp_path):
     skylake.write_text(head + "flags\t\t: fpu sse2 avx2 avx512f avx512bw avx512vl\n\nprocessor\t: 1\nflags\t\t: amx_bf16\n")
     sapphire.write_text(head + "flags\t\t: fpu avx512f avx512_bf16 amx_bf16 amx_tile\n")
     cpu = torch.device("cpu")
-    assert not sac.native_bf16(cpu, str(skylake))  # only the first processor's flags count
-    assert sac.native_bf16(cpu, str(sapphire))
-    assert not sac.native_bf16(cpu, str(tmp_path / "missing"))
-    assert sac.cpu_info(str(skylake))["model"] == "Intel(R) Xeon(R) Processor @ 2.00GHz"
+    assert not hardware.native_bf16(cpu, str(skylake))  # only the first processor's flags count
+    assert hardware.native_bf16(cpu, str(sapphire))
+    assert not hardware.native_bf16(cpu, str(tmp_path / "missing"))
+    assert hardware.cpu_info(str(skylake))["model"] == "Intel(R) Xeon(R) Processor @ 2.00GHz"

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from cantabile_core import checkpoints, residual, rollout, sac, train
+from cantabile_core import checkpoints, hardware, residual, rollout, sac, train
 from cantabile_core import songs as songs_lib
 from cantabile_core.env import CantabileEnv, TaskConfig, make_env
 
@@ -329,7 +329,7 @@ def test_bf16_and_threads_are_decided_per_run(base_run, tmp_path):
     out = tmp_path / "resumed"
     shutil.copytree(base_run, out)
     trainer = train.Trainer(tiny_config(out, method="robopianist", steps=300))
-    assert trainer.learner.options.bf16 is sac.native_bf16(torch.device("cpu"))
+    assert trainer.learner.options.bf16 is hardware.native_bf16(torch.device("cpu"))
     recorded = trainer.checkpoint_config(trainer.steps)
     assert recorded["learner"] == {"bf16": trainer.learner.options.bf16, "compiled": False, "threads": os.cpu_count()}
     for bad, message in ((dict(bf16="maybe"), "--bf16 must be auto, on or off, got 'maybe'"),
