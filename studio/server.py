@@ -246,16 +246,20 @@ def create_app(studio: Studio, port: int = 8080, allow_hosts=(), token: Optional
                 "intensity_range": [C.INTENSITY_MIN, C.INTENSITY_MAX],
                 "songs": studio.library.song_names(), "policies": studio.library.as_dicts(studio.session.song.name)}
 
-    def roll_increment(since: int, generation: int, notes_version: int) -> dict:
-        """The onsets after `since`, and the score notes only when their targets changed
-        since `notes_version` (a long song's notes are sent once, not every time)."""
+    def roll_increment(since: int, generation: int, notes_version: int, window: int = -1) -> dict:
+        """The onsets after `since`, and the score notes of the roll's window
+        (`LiveSession.roll_window`) only when their targets changed since `notes_version`
+        or the window moved on from the one starting at step `window`: a long song's notes
+        are sent a minute at a time, and only when they change."""
         s = studio.session
         if generation != s.generation:
             since, notes_version = 0, -1
-        notes = s.score_notes()  # (cached) before the version is read, so the two agree
+        start, end = s.roll_window()
+        notes = s.window_notes(start, end)  # (cached) before the version is read, so the two agree
         version = s.notes_version
+        changed = notes_version != version or window != start
         return {"generation": s.generation, "step": s.step, "steps": s.env.steps_per_episode, "intensity": s.intensity,
-                "notes_version": version, "notes": notes if notes_version != version else None,
+                "window": [start, end], "notes_version": version, "notes": notes if changed else None,
                 "onsets": s.onsets_since(max(since, 0)), "since": max(since, 0)}
 
     @app.get("/api/state")
@@ -263,8 +267,8 @@ def create_app(studio: Studio, port: int = 8080, allow_hosts=(), token: Optional
         return {**live_state(), **catalog()}
 
     @app.get("/api/roll")
-    def roll(since: int = 0, generation: int = -1, notes_version: int = -1):
-        return roll_increment(since, generation, notes_version)
+    def roll(since: int = 0, generation: int = -1, notes_version: int = -1, window: int = -1):
+        return roll_increment(since, generation, notes_version, window)
 
     @app.get("/api/stream")
     async def stream(request: Request):
@@ -282,15 +286,15 @@ def create_app(studio: Studio, port: int = 8080, allow_hosts=(), token: Optional
                 if text != sent.get(name):
                     sent[name] = text
                     events.append((name, text))
-            r = roll_increment(sent["since"], sent["generation"], sent["notes_version"])
+            r = roll_increment(sent["since"], sent["generation"], sent["notes_version"], sent["window"])
             if r["generation"] != sent["generation"] or r["onsets"] or r["notes"] is not None:
                 sent["since"] = r["since"] + len(r["onsets"])
-                sent["generation"], sent["notes_version"] = r["generation"], r["notes_version"]
+                sent["generation"], sent["notes_version"], sent["window"] = r["generation"], r["notes_version"], r["window"][0]
                 events.append(("roll", json.dumps(r)))
             return events
 
         async def events():
-            sent = {"since": 0, "generation": -1, "notes_version": -1}
+            sent = {"since": 0, "generation": -1, "notes_version": -1, "window": -1}
             yield f"retry: {STREAM_RETRY_MS}\n\n"
             while not await request.is_disconnected():
                 for name, text in await run_in_threadpool(increments, sent):

@@ -12,7 +12,7 @@ import threading
 import time
 import traceback
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -25,6 +25,7 @@ from studio.scene import NEAR_STEPS, PianoScene, classify
 
 _VERSIONS = itertools.count(1)  # generations and note versions, never repeated in one studio
 SPEEDS = (0.25, 0.5, 1.0, 1.5, 2.0, 4.0)
+ROLL_WINDOW_STEPS = 1200  # the piano roll shows at most a minute of the song around the playhead
 MAX_SPEED = 0.0  # 0 = as fast as the machine allows (benchmarks)
 
 
@@ -226,6 +227,28 @@ class LiveSession:
             if cached is None or cached[0] != key:
                 self._notes_cache = (key, self._score_notes())
             return self._notes_cache[1]
+
+    def roll_window(self) -> Tuple[int, int]:
+        """The steps the piano roll shows: the whole song, or for a song longer than
+        ROLL_WINDOW_STEPS a window that jumps on by half its width, keeping the playhead
+        in its first three quarters (so the page is sent new notes every 30 s, not every step)."""
+        steps, width = self.env.steps_per_episode, ROLL_WINDOW_STEPS
+        if steps <= width:
+            return 0, steps
+        half = width // 2
+        start = min(max((self.step // half) * half - half // 2, 0), steps - width)
+        return start, start + width
+
+    def window_notes(self, start: int, end: int) -> List[Dict]:
+        """The score notes sounding within steps [start, end) (cached like `score_notes`)."""
+        notes = self.score_notes()
+        if start == 0 and end >= self.env.steps_per_episode:
+            return notes
+        key = (id(notes), start, end)
+        cached = getattr(self, "_window_cache", None)
+        if cached is None or cached[0] != key:
+            self._window_cache = (key, [n for n in notes if n["step"] < end and n["end"] > start])
+        return self._window_cache[1]
 
     def _score_notes(self) -> List[Dict]:
         targets = self.env.task.targets

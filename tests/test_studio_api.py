@@ -23,7 +23,7 @@ from cantabile_core import checkpoints, rollout, songs, video
 from studio.jobs import JobError, JobManager
 from studio.library import Library
 from studio.server import Studio, create_app, free_port
-from studio.session import LiveSession
+from studio.session import MAX_SPEED, ROLL_WINDOW_STEPS, LiveSession
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -445,5 +445,34 @@ def test_listing_policies_reads_no_weights(tmp_path, monkeypatch):
         shipped = next(p["id"] for p in policies if p["source"] == "shipped")
         assert client.post("/api/select", json={"policy": shipped}).status_code == 200
         assert len(read) == 1  # chosen: its weights, once
+    finally:
+        studio.close()
+
+
+def test_a_long_songs_roll_is_sent_a_window_at_a_time(tmp_path):
+    # 100 s of notes: the page is sent the minute around the playhead, and new notes only
+    # when the window moves on (or c changes), not the whole song on every change.
+    studio = Studio("twinkle", tmp_path)
+    try:
+        client = TestClient(create_app(studio, PORT), base_url=BASE)
+        notes = [(60 + (i % 12), 0.5 * i, 0.5 * i + 0.4) for i in range(200)]
+        song = client.post("/api/upload", files={"file": ("long.mid", midi_bytes(notes), "audio/midi")}).json()["song"]
+        assert client.post("/api/select", json={"song": song}).status_code == 200
+        first = client.get("/api/roll").json()
+        start, end = first["window"]
+        assert (start, end) == (0, ROLL_WINDOW_STEPS) and first["steps"] > 1.5 * ROLL_WINDOW_STEPS
+        assert first["notes"] and all(n["step"] < end for n in first["notes"])
+        assert len(first["notes"]) < 0.7 * len(notes)
+        again = client.get("/api/roll", params={"window": start, "notes_version": first["notes_version"],
+                                                "generation": first["generation"]}).json()
+        assert again["notes"] is None  # nothing changed: nothing re-sent
+        studio.session.set_speed(MAX_SPEED)
+        client.post("/api/control", json={"action": "play"})
+        wait_for(lambda: studio.session.step >= ROLL_WINDOW_STEPS // 2 + 5, 120, "the playhead to pass half a window")
+        moved = client.get("/api/roll", params={"window": start, "notes_version": first["notes_version"],
+                                                "generation": first["generation"]}).json()
+        new_start, new_end = moved["window"]
+        assert new_start > start and new_start <= moved["step"] < new_end
+        assert moved["notes"] and all(n["end"] > new_start and n["step"] < new_end for n in moved["notes"])
     finally:
         studio.close()

@@ -108,14 +108,15 @@ function applyState(s, asked = performance.now()) {
 
 async function refreshRoll() {
   const since = view.generation === view.state?.generation ? view.onsets.length : 0;
-  applyRoll(await api(`/api/roll?since=${since}&generation=${view.generation}&notes_version=${view.notesVersion ?? -1}`));
+  applyRoll(await api(`/api/roll?since=${since}&generation=${view.generation}&notes_version=${view.notesVersion ?? -1}`
+                      + `&window=${view.window ? view.window[0] : -1}`));
 }
 
 // An increment of the roll: onsets from index `r.since` on (a new generation starts over).
 function applyRoll(r) {
   if (r.generation !== view.generation) view.onsets = [];
   view.generation = r.generation;
-  if (r.notes !== null) { view.notes = r.notes; view.notesVersion = r.notes_version; }
+  if (r.notes !== null) { view.notes = r.notes; view.notesVersion = r.notes_version; view.window = r.window; }
   view.onsets = view.onsets.slice(0, r.since).concat(r.onsets);
   view.step = r.step;
   view.steps = r.steps;
@@ -150,13 +151,16 @@ function poll() {
 // --- Piano roll ----------------------------------------------------------------------
 
 function rollGeometry(canvas) {
-  const pitches = view.notes.map((n) => n.pitch).concat(view.onsets.map((o) => o.key + 21));
+  // The steps shown: the whole song, or for a long one the window the studio sent notes for.
+  const [w0, w1] = view.window || [0, view.steps];
+  const shown = view.onsets.filter((o) => o.step >= w0 && o.step < w1);
+  const pitches = view.notes.map((n) => n.pitch).concat(shown.map((o) => o.key + 21));
   const lo = Math.min(...pitches, 60) - 2, hi = Math.max(...pitches, 72) + 2;
   const width = canvas.clientWidth, height = canvas.height;
-  const x = (step) => 40 + (step / Math.max(view.steps, 1)) * (width - 50);
+  const x = (step) => 40 + ((step - w0) / Math.max(w1 - w0, 1)) * (width - 50);
   const rowH = (height - 20) / (hi - lo + 1);
   const y = (pitch) => 10 + (hi - pitch) * rowH;
-  return { lo, hi, x, y, rowH, width, height };
+  return { lo, hi, x, y, rowH, width, height, shown };
 }
 
 function drawRoll() {
@@ -183,7 +187,8 @@ function drawRoll() {
     n._box = [x0, yy - h, x1, yy + g.rowH];
     n._onset = matchedTargets.get(`${n.step}:${n.key}`);
   }
-  for (const o of view.onsets) {
+  for (const o of view.onsets) o._box = null;  // off the window: no hover
+  for (const o of g.shown) {
     const x0 = g.x(o.step), yy = g.y(o.key + 21);
     ctx.fillStyle = COLORS[o.kind];
     ctx.globalAlpha = 0.85;
@@ -231,7 +236,7 @@ function drawLoudness() {
   const written = runningMean(notes, "target", 8).map((v, i) => [notes[i].step, v]);
   path(written, "#bbb", 2);
   path(written.filter(([step]) => step <= view.step), "#555", 2);
-  const matched = view.onsets.filter((o) => o.target !== null);
+  const matched = g.shown.filter((o) => o.target !== null);
   path(runningMean(matched, "velocity", 8).map((v, i) => [matched[i].step, v]), "#6b3fa0", 2);
   ctx.fillStyle = "#6b3fa0";
   for (const o of matched) {
@@ -240,7 +245,7 @@ function drawLoudness() {
     ctx.fill();
   }
   ctx.fillStyle = "#999";
-  for (const o of view.onsets.filter((o) => o.target === null)) ctx.fillRect(g.x(o.step) - 0.5, y(o.velocity) - 3, 1, 6);
+  for (const o of g.shown.filter((o) => o.target === null)) ctx.fillRect(g.x(o.step) - 0.5, y(o.velocity) - 3, 1, 6);
   ctx.font = "10px sans-serif";
   ctx.fillStyle = "#555";
   ctx.fillText("written (commanded) loudness", 44, 12);
