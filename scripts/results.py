@@ -175,6 +175,9 @@ def render(data) -> str:
         verdict = velocity_verdict(rows)
         if verdict:
             lines += ["", verdict]
+        residual_note = residual_on_kinematic_note(rows)
+        if residual_note:
+            lines += ["", residual_note]
         if any(r["relative"] for r in rows):
             lines += ["", "Relative change against the RoboPianist-reward row:", "",
                       "| method | Note F1 | Onset F1 | Vel MAE | Vel F1 | Mel-L2 | Loudness corr |", "|---|---|---|---|---|---|---|"]
@@ -223,6 +226,25 @@ def render(data) -> str:
 SHORTFALL = Path(__file__).with_name("results_notes.md").read_text().strip() if Path(__file__).with_name("results_notes.md").exists() else ""
 
 
+def residual_on_kinematic_note(rows) -> str:
+    """The residual on the kinematic base against the base it refines, whichever way it goes."""
+    kin = next((r for r in rows if r["method"] == "kinematic"), None)
+    res = next((r for r in rows if r["method"] == "residual_kinematic"), None)
+    if not (kin and res):
+        return ""
+    parts = []
+    for key, name, digits in (("note_f1", "Note F1", 3), ("onset_f1", "Onset F1", 3), ("velocity_f1", "Velocity F1", 3),
+                              ("velocity_mae", "Vel MAE", 2)):
+        a, b = kin[key], res[key]
+        if a is None or b is None:
+            continue
+        parts.append(f"{name} {_f(a, digits)} -> {_f(b, digits)} ({b - a:+.{digits}f})")
+    held = all(res[k] is not None and kin[k] is not None and res[k] >= kin[k] for k in ("note_f1", "velocity_f1"))
+    return (f"The residual on the kinematic base (`residual_kinematic`, {res['train_steps']:,} steps) against that base "
+            f"at c = 1: " + ", ".join(parts) + ". Its Note F1 and Velocity F1 are "
+            + ("each at least the base's." if held else "not both at least the base's."))
+
+
 def default_policy_note(data) -> str:
     """Which approach the studio defaults to, and the numbers behind it."""
     pairs = []
@@ -232,9 +254,12 @@ def default_policy_note(data) -> str:
         if kin and trained:
             best = max(trained, key=lambda r: r["note_f1"])
             pairs.append(f"{song} {_f(kin['note_f1'])} against {_f(best['note_f1'])} ({best['method']})")
+    with_residual = sorted(song for song, block in data["songs"].items()
+                           if any(r["method"] == "residual_kinematic" for r in block["rows"]))
     return (
         "The studio (`studio.library.Library.default_policy`) plays a residual on the kinematic base where one "
-        "ships for the song (`residual_kinematic`), else the kinematic pianist: it plays every song, uploads "
+        "ships for the song (`residual_kinematic`: " + (", ".join(with_residual) if with_residual else "none yet")
+        + "), else the kinematic pianist: it plays every song, uploads "
         "included, from the first second and with no checkpoint. Note F1 of the kinematic pianist against the "
         "best shipped policy trained from scratch: " + ("; ".join(pairs) if pairs else "no song has both") + "."
     )
