@@ -25,8 +25,9 @@ from cantabile_core import kinematic, songs
 from cantabile_core.env import CantabileEnv, TaskConfig
 from cantabile_core.files import atomic_write_bytes
 
-# m above the key top the finger waits at: resting on the key (0) the strike only pushes
-# it down (velocity ~10-20 on the probe), from 5 mm it is near 45, from 3-5 cm 60-80.
+# m above the key top the finger waits at. In the shipped calibration (drive 1, the
+# fingers other than the thumbs): resting on the key (0) sounds velocity 29-38, from 1 cm
+# 29-54, from 3 cm 60-81, from 5 cm 77-97. The thumbs reach only 3-22 at any height.
 HEIGHTS = (0.0, 0.002, 0.004, 0.007, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05)
 # Drives below 1 sound softer on the probe but land a step late in real passages, where
 # the finger is still moving when the strike begins (nocturne's onset F1 0.338 with them
