@@ -389,7 +389,8 @@ class KinematicPianist:
         self._by_finger: List[List[Stroke]] = [[s for s in self.strokes if s.finger == f] for f in range(10)]
         self._lift_steps = [[s.release - RELEASE_LEAD for s in mine] for mine in self._by_finger]
         self._strikes: Dict[Tuple[int, int, float], Strike] = {}
-        self._forearm_plan = self._plan_forearm(targets.steps)
+        self.forearm_plan = self._plan_forearm(targets.steps)
+        """(hand, step, [tx, ty]): where each hand's forearm should be at each step (`_plan_forearm`)"""
         self._nominal = [self._nominal_posture(ik) for ik in self.ik]
         # The slide servo over one control step, x(t + dt) = Phi x(t) + Gamma u: its gain
         # (300 N/m), the joint's damping (67.5 N s/m) and the mass it moves (the forearm
@@ -523,7 +524,7 @@ class KinematicPianist:
         one-command model predictive step on the servo's exact discrete model, which a
         plain position command lags by 2 / 8.9 s), clipped to within SLIDE_OVERSHOOT of
         that place."""
-        plan = self._forearm_plan[hand]
+        plan = self.forearm_plan[hand]
         at = lambda i: plan[min(max(i, 0), len(plan) - 1)]
         goal = at(t + 2)
         goal_velocity = (at(t + 3) - at(t + 1)) / (2 * C.CONTROL_TIMESTEP)
@@ -560,7 +561,7 @@ class KinematicPianist:
 
     def _hand_shift(self, finger: int, t: int) -> float:
         hand = 1 if finger >= 5 else 0
-        plan = self._forearm_plan[hand]
+        plan = self.forearm_plan[hand]
         tx = plan[min(t, len(plan) - 1), 0]
         return (tx - self.rest_tx[hand]) * self.tx_sign[hand]
 
@@ -568,7 +569,9 @@ class KinematicPianist:
         """Whether the hand has left (or not yet reached) the place it plays `stroke` from."""
         return abs(self._hand_shift(stroke.finger, t) - self._hand_shift(stroke.finger, stroke.onset)) > HOLD_REACH
 
-    def _press_point(self, finger: int, key: int) -> np.ndarray:
+    def press_point(self, finger: int, key: int) -> np.ndarray:
+        """Where `finger` presses `key` (world xyz): the key's point, or for a thumb on a
+        white key the front of it, where a thumb reaches below the key top."""
         point = self.key_points[key].copy()
         if finger % 5 == 0 and not self.key_is_black[key]:
             point[0] = THUMB_PRESS_X
@@ -606,15 +609,15 @@ class KinematicPianist:
             if abs(tip[1] - self.key_points[current.key, 1]) > STRIKE_ALIGN:
                 self._held_back.add((finger, current.onset))
         if current is not None and (finger, current.onset) in self._held_back:
-            point = self._press_point(finger, current.key)  # wait over the key, silent, until the note is over
+            point = self.press_point(finger, current.key)  # wait over the key, silent, until the note is over
             point[2] += max(height, HOVER_HEIGHT)
             return point, "hover", np.nan
         if current is not None:
-            point = self._press_point(finger, current.key)
+            point = self.press_point(finger, current.key)
             point[2] -= STRIKE_DEPTH if t <= current.onset else HOLD_DEPTH
             return point, "press", drive if t <= current.onset else np.nan
         if upcoming is not None and upcoming.onset - t <= NEAR_STEPS and not self._out_of_reach(upcoming, t):
-            point = self._press_point(finger, upcoming.key)
+            point = self.press_point(finger, upcoming.key)
             point[2] += height if upcoming.onset - t <= SETTLE_STEPS else max(height, HOVER_HEIGHT)
             return point, "hover", np.nan
         point = self.rest_tips[finger].copy()

@@ -75,10 +75,10 @@ def diagnose(name: str, fingering: str = "auto") -> Dict[str, object]:
         if outcome == "on time":
             notes[(outcome, "")] += 1
             continue
-        point = pianist._press_point(stroke.finger, stroke.key)
+        point = pianist.press_point(stroke.finger, stroke.key)
         if stroke.finger % 5 == 0 and pianist.key_is_black[stroke.key]:
             cause = "thumb on black key"
-        elif abs(slides[t, hand] - pianist._forearm_plan[hand, t, 0]) > PLACE_TOLERANCE:
+        elif abs(slides[t, hand] - pianist.forearm_plan[hand, t, 0]) > PLACE_TOLERANCE:
             cause = "hand not in place"
         elif abs(tips[t, stroke.finger, 1] - point[1]) > TIP_TOLERANCE:
             cause = "fingertip off key"

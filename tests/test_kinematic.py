@@ -145,7 +145,7 @@ def test_a_chord_place_counts_the_keys_its_hand_still_holds():
     held, added = sorted((s for s in pianist.strokes if s.finger < 5), key=lambda s: s.onset)
     shift = lambda strokes: np.mean([pianist.key_points[s.key, 1] - pianist.press_offsets[s.finger, 1] for s in strokes])
     tx = lambda shift: pianist.rest_tx[0] + pianist.tx_sign[0] * shift
-    plan = pianist._forearm_plan[0, :, 0]
+    plan = pianist.forearm_plan[0, :, 0]
     assert plan[added.onset] == pytest.approx(tx(shift([held, added])))  # not where the added key alone would put it
     assert abs(tx(shift([added])) - plan[added.onset]) > 0.005
 
