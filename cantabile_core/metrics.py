@@ -139,13 +139,17 @@ def onsets_of(notes: Sequence[NoteEvent]) -> List[Tuple[int, int, int]]:
 # --- Note F1 -------------------------------------------------------------------------
 
 
+def frame_f1_of(truth: np.ndarray, pred: np.ndarray) -> float:
+    """One frame's binary F1 over the 88 keys (1 when no key is due and none is down)."""
+    truth, pred = np.asarray(truth, bool), np.asarray(pred, bool)
+    tp = int(np.sum(truth & pred))
+    errors = int(np.sum(truth ^ pred))
+    return 2 * tp / (2 * tp + errors) if 2 * tp + errors > 0 else 1.0
+
+
 def frame_f1(y_true: np.ndarray, y_pred: np.ndarray) -> float:
     """RoboPianist's key-press F1: mean over frames of binary F1 (zero_division = 1)."""
-    f1s = []
-    for truth, pred in zip(np.asarray(y_true, bool), np.asarray(y_pred, bool)):
-        tp = int(np.sum(truth & pred))
-        errors = int(np.sum(truth ^ pred))
-        f1s.append(2 * tp / (2 * tp + errors) if 2 * tp + errors > 0 else 1.0)
+    f1s = [frame_f1_of(truth, pred) for truth, pred in zip(np.asarray(y_true, bool), np.asarray(y_pred, bool))]
     return float(np.mean(f1s)) if f1s else 0.0
 
 

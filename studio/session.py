@@ -7,6 +7,7 @@ intensity command set from the page is applied at the next control step: in the
 look-ahead the policy sees and in the targets the piano roll and the metrics use.
 """
 
+import bisect
 import itertools
 import threading
 import time
@@ -87,6 +88,9 @@ class LiveSession:
                 self._pending_intensity = None
             self.onsets: List[Onset] = []
             self.key_states: List[np.ndarray] = []
+            # Each step's key-press F1, as it is played: the running Note F1 is their mean
+            # (metrics.frame_f1, one frame at a time, so a long song's total costs no more late).
+            self.frame_f1s = np.zeros(self.env.steps_per_episode)
             self.notes_version = next(_VERSIONS)  # the score notes' targets changed
             self.finished = False
             self.error = None
@@ -199,6 +203,7 @@ class LiveSession:
                 if self.scene is not None:
                     self.scene.light(key, kind)
             activation = self.env.task.piano.activation.copy()
+            self.frame_f1s[len(self.key_states)] = metrics.frame_f1_of(self.env.task.targets.active[t], activation)
             self.key_states.append(activation)
             if self.scene is not None:
                 self.scene.update(activation, self.env.physics)
@@ -250,6 +255,14 @@ class LiveSession:
             self._window_cache = (key, [n for n in notes if n["step"] < end and n["end"] > start])
         return self._window_cache[1]
 
+    def _score_onsets(self):
+        """The score notes as (step, key, target) in step order, and their steps (for bisect)."""
+        notes = self.score_notes()
+        cached = getattr(self, "_onsets_cache", None)
+        if cached is None or cached[0] is not notes:
+            self._onsets_cache = (notes, [(n["step"], n["key"], n["target"]) for n in notes], [n["step"] for n in notes])
+        return self._onsets_cache[1], self._onsets_cache[2]
+
     def _score_notes(self) -> List[Dict]:
         targets = self.env.task.targets
         history = self.env.task.performance.intensity
@@ -274,11 +287,11 @@ class LiveSession:
     def _totals(self) -> Dict:
         with self.lock:
             steps = len(self.key_states)
-            targets = self.env.task.targets
-            ref = [(n["step"], n["key"], n["target"]) for n in self.score_notes() if n["step"] < steps]
+            ref, ref_steps = self._score_onsets()
+            ref = ref[: bisect.bisect_left(ref_steps, steps)]  # the notes due so far
             perf = [(o.step, o.key, o.velocity) for o in self.onsets]
             scores = metrics.onset_metrics(ref, perf)
-            note_f1 = metrics.frame_f1(targets.active[:steps], np.array(self.key_states)) if steps else None
+            note_f1 = float(np.mean(self.frame_f1s[:steps])) if steps else None
         matched = [(o.target, o.velocity) for o in self.onsets if o.target is not None]
         return {
             "note_f1": note_f1, "onset_f1": scores["onset_f1"], "velocity_mae": scores["velocity_mae"],

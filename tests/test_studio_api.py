@@ -19,7 +19,7 @@ import numpy as np
 import uvicorn
 from fastapi.testclient import TestClient
 
-from cantabile_core import checkpoints, rollout, songs, video
+from cantabile_core import checkpoints, metrics, rollout, songs, video
 from studio.jobs import JobError, JobManager
 from studio.library import Library
 from studio.server import Studio, create_app, free_port
@@ -365,6 +365,10 @@ def test_the_live_performance_shows_every_strike_the_rollout_records():
         while not session.finished:
             session.advance()
         assert [(o.step, o.key, o.velocity) for o in session.onsets] == recorded
+        # The running Note F1, kept a frame at a time, is the metric over the whole episode.
+        steps = len(session.key_states)
+        assert session.totals()["note_f1"] == metrics.frame_f1(session.env.task.targets.active[:steps],
+                                                               np.array(session.key_states))
     finally:
         session.close()
 
