@@ -27,7 +27,6 @@ from cantabile_core.metrics import METRIC_KEYS
 from cantabile_core.protocols import BASE_FRACTION, PROTOCOLS, SWEEP_BASE_OF as BASE_OF, SWEEP_METHODS as METHODS
 
 
-
 class SweepError(ValueError):
     pass
 
@@ -197,7 +196,6 @@ def run_ray(runs: List[Run], root: Path, address: Optional[str] = None, cpus_per
         if is_done(run, root):
             return run.id
         out = run.out(root)
-        out.parent.mkdir(parents=True, exist_ok=True)
         rc = launch.start(run.command(root, by_id, extra), out.parent / f"seed{run.seed}.log").wait()
         if rc != 0 or not is_done(run, root):
             raise RuntimeError(f"{run.id} exited with code {rc}:\n{launch.tail(out.parent / f'seed{run.seed}.log')}")

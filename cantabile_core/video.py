@@ -14,7 +14,7 @@ H.264 video and AAC audio are muxed by PyAV, whose wheels carry their own FFmpeg
 """
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from fractions import Fraction
 from pathlib import Path
 from typing import Callable, Iterator, Optional, Sequence, Tuple
@@ -38,8 +38,8 @@ class Framing:
 
     lookat: Tuple[float, float, float]
     distance: float
+    elevation: float
     azimuth: float = 0.0
-    elevation: float = -45.0
 
     def position(self) -> Tuple[float, float, float]:
         """Where the camera is (what viser, which takes a position and a look-at, needs)."""
@@ -65,8 +65,7 @@ def framing(key_y: Sequence[float]) -> Framing:
     half = min(max((hi - lo) / 2 + FRAME_MARGIN, FRAME_MIN_HALF_WIDTH), KEYBOARD_HALF_WIDTH)
     centre = float(np.clip((lo + hi) / 2, -KEYBOARD_HALF_WIDTH + half, KEYBOARD_HALF_WIDTH - half))
     x, _, z = OVERVIEW.lookat
-    return Framing(lookat=(x, centre, z), distance=OVERVIEW.distance * half / KEYBOARD_HALF_WIDTH,
-                   azimuth=OVERVIEW.azimuth, elevation=OVERVIEW.elevation)
+    return replace(OVERVIEW, lookat=(x, centre, z), distance=OVERVIEW.distance * half / KEYBOARD_HALF_WIDTH)
 
 
 class VideoError(ValueError):

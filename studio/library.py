@@ -132,6 +132,7 @@ class Library:
         self.shipped_dir = shipped_dir
         self.extra_checkpoint = extra_checkpoint
         self._listings: Dict[str, Tuple[float, List[PolicyEntry]]] = {}
+        self._song_listing: Optional[Tuple[float, List[str]]] = None
 
     # Songs.
 
@@ -145,8 +146,14 @@ class Library:
         return None
 
     def song_names(self) -> List[str]:
-        uploaded = sorted(f"upload:{p.stem}" for p in self.uploads.iterdir() if p.suffix in UPLOAD_SUFFIXES)
-        return list(songs.BUNDLED) + uploaded
+        """The bundled songs and the uploads. Listed from the uploads directory at most every
+        LISTING_TTL_S (every viewer's stream asks ten times a second), and at once after
+        this library published or removed an upload."""
+        now = time.monotonic()
+        if self._song_listing is None or now - self._song_listing[0] > LISTING_TTL_S:
+            uploaded = sorted(f"upload:{p.stem}" for p in self.uploads.iterdir() if p.suffix in UPLOAD_SUFFIXES)
+            self._song_listing = (now, list(songs.BUNDLED) + uploaded)
+        return list(self._song_listing[1])
 
     def load_song(self, name: str) -> songs.Song:
         if name in songs.BUNDLED:
@@ -191,6 +198,7 @@ class Library:
             raise
         os.replace(incoming, self.uploads / f"{stem}{suffix}")
         self._enforce_quota(keep)
+        self._song_listing = None  # the listing changed
         return f"upload:{stem}", info
 
     def _enforce_quota(self, keep: Optional[str]) -> None:
