@@ -27,10 +27,10 @@ import time
 import numpy as np
 import torch
 
-from cantabile_core import hardware, sac, train
+from cantabile_core.rl import hardware, sac, speed, train
 
 
-def make_update(options: sac.LearnerOptions, obs_dim: int, act_dim: int, sparse, batch: int, threads: int = 1):
+def make_update(options: speed.LearnerOptions, obs_dim: int, act_dim: int, sparse, batch: int, threads: int = 1):
     torch.set_num_threads(threads)
     learner = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), options=options, sparse_columns=sparse)
     rng = np.random.default_rng(0)
@@ -81,19 +81,18 @@ def main() -> None:
     cores = os.cpu_count() or 1
     print(f"bf16 matmuls native: {bf16}; cores: {cores}", flush=True)
     variants = {  # name: (learner options, concurrent simulation, learner threads)
-        "naive": (sac.LearnerOptions.plain(), False, 1),
-        "fast": (sac.LearnerOptions(bf16=bf16), True, 1),
-        "compiled": (sac.LearnerOptions(bf16=bf16, compile=True), True, 1),
+        "naive": (speed.LearnerOptions.plain(), False, 1),
+        "fast": (speed.LearnerOptions(bf16=bf16), True, 1),
+        "compiled": (speed.LearnerOptions(bf16=bf16, compile=True), True, 1),
     }
     if cores > 1:
-        variants[f"compiled-{cores}t"] = (sac.LearnerOptions(bf16=bf16, compile=True), True, cores)
+        variants[f"compiled-{cores}t"] = (speed.LearnerOptions(bf16=bf16, compile=True), True, cores)
     if args.only:
         variants = {name: v for name, v in variants.items() if name == "naive" or name in args.only}
     update_times = update_ms(variants, env.observation_dim, env.action_dim, sparse)
     results = {}
     for name, (options, concurrent, threads) in variants.items():
         ms = update_times[name]
-        start = time.perf_counter()
         with tempfile.TemporaryDirectory() as out:
             config = train.TrainConfig(
                 song=args.song, method="e2e", out=out, steps=args.warmup + args.steps, eval_every=10**9,

@@ -22,7 +22,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save
 
-from cantabile_core import __version__, kinematic, residual, sac
+from cantabile_core import __version__, kinematic, residual
+from cantabile_core.rl import sac
 from cantabile_core.env import TaskConfig
 from cantabile_core.files import atomic_write_bytes
 

@@ -16,7 +16,7 @@ environment RoboPianist offers, for anything that wants dm_env.
 """
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from dm_control.composer.observation import observable
@@ -68,6 +68,15 @@ class Performance:
     releases: List[Tuple[int, int, float]] = field(default_factory=list)  # (step, key, time)
     sustain: List[int] = field(default_factory=list)  # pedal state after each step
     intensity: List[float] = field(default_factory=list)  # c in force at each step
+
+
+def first_strikes(onsets: Sequence[Tuple[int, int]]) -> Dict[int, int]:
+    """Key -> realised velocity of its first strike among `onsets` (key, velocity): a key
+    struck twice in one control step counts once, as the rewards and onset matching count it."""
+    pressed: Dict[int, int] = {}
+    for key, velocity in onsets:
+        pressed.setdefault(key, velocity)
+    return pressed
 
 
 class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
@@ -157,7 +166,6 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
     def _reset_dynamics_state(self) -> None:
         self._r_vel = 0.0
         self._r_onset = 0.0
-        self._pressed: Dict[int, int] = {}
         self._step_onsets: List[Tuple[int, int]] = []
         self._step_targets: Dict[int, int] = {}
         self._performance = Performance()
@@ -183,18 +191,17 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
         t = self._t_idx  # the step just taken (incremented by super)
         super().after_step(physics, random_state)
         onsets, releases = self._sensor.drain()
-        self._pressed = {}
         self._step_onsets = [(event.key, event.velocity) for event in onsets]
         for event in onsets:
-            self._pressed.setdefault(event.key, event.velocity)  # first strike in the step counts
             self._performance.onsets.append((t, event.key, event.velocity, event.time))
         for event in releases:
             self._performance.releases.append((t, event.key, event.time))
         self._performance.sustain.append(int(self.piano.sustain_activation[0]))
         self._performance.intensity.append(self._step_intensity)
         self._step_targets = self._targets.onsets_at(t, self._step_intensity)
-        self._r_vel = rewards.velocity_reward(self._pressed, self._step_targets)
-        self._r_onset = rewards.onset_reward(self._pressed, self._step_targets)
+        pressed = first_strikes(self._step_onsets)
+        self._r_vel = rewards.velocity_reward(pressed, self._step_targets)
+        self._r_onset = rewards.onset_reward(pressed, self._step_targets)
         self._update_velocity_goal(self._t_idx)
         if self._ot:
             self._update_ot_state(physics)
@@ -245,7 +252,7 @@ class CantabileTask(piano_with_shadow_hands.PianoWithShadowHands):
         """(pressed key -> realised velocity, score onset key -> target) of the last step.
         A key struck twice in one step counts once here (its first strike), as the rewards
         and the onset matching count it; `step_onsets` has every strike."""
-        return self._pressed, self._step_targets
+        return first_strikes(self._step_onsets), self._step_targets
 
     @property
     def step_onsets(self) -> List[Tuple[int, int]]:

@@ -14,7 +14,6 @@ import pretty_midi
 
 from cantabile_core import constants as C
 from cantabile_core.files import atomic_write_bytes
-from cantabile_core.targets import command_velocity
 
 PIANO_PROGRAM = 0  # General MIDI acoustic grand piano.
 
@@ -64,9 +63,7 @@ def performance_midi(performance, steps: int, dt: float = C.CONTROL_TIMESTEP) ->
 def reference_midi(targets, intensity_per_step, dt: float = C.CONTROL_TIMESTEP) -> pretty_midi.PrettyMIDI:
     """The score on the control grid; `intensity_per_step` is c at each step (or one float)."""
     pm, piano = _new_midi()
-    c = targets.intensity_per_step(intensity_per_step)  # steps not yet played keep the last c
-    for note in targets.notes():
-        velocity = int(command_velocity([note.written], c[note.step])[0])
+    for note, velocity in zip(targets.notes(), targets.commanded(intensity_per_step).tolist()):
         piano.notes.append(pretty_midi.Note(velocity=velocity, pitch=note.key + C.MIN_MIDI_PITCH,
                                             start=note.step * dt, end=note.end * dt))
     piano.notes.sort(key=lambda n: (n.start, n.pitch))

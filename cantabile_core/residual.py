@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from cantabile_core import constants as C
-from cantabile_core import sac
+from cantabile_core.rl import sac
 
 MASKS = ("fingers", "fingers+wrist", "fingers+wrist+forearm")
 

@@ -12,6 +12,7 @@ c is any positive number for the formula; the policies were trained and are swep
 """
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Dict, Iterator, NamedTuple
 
 import numpy as np
@@ -35,12 +36,16 @@ def check_intensity(c, trained_range: bool = False) -> float:
     return value
 
 
-def command_velocity(target, intensity: float) -> np.ndarray:
-    """Intensity command: g_cmd = clip(round(c * g), 1, 127) for every non-zero g; 0 stays 0."""
-    if not np.isfinite(intensity) or intensity <= 0:
-        raise ValueError(f"intensity must be a positive number, got {intensity!r}")
+def command_velocity(target, intensity) -> np.ndarray:
+    """Intensity command: g_cmd = clip(round(c * g), 1, 127) for every non-zero g; 0 stays 0.
+
+    `intensity` is one c, or one per target (an array broadcast against `target`)."""
+    c = np.asarray(intensity, dtype=np.float64)
+    if not np.all(np.isfinite(c)) or np.any(c <= 0):
+        bad = intensity if c.ndim == 0 else float(c[~(np.isfinite(c) & (c > 0))][0])
+        raise ValueError(f"intensity must be a positive number, got {bad!r}")
     g = np.asarray(target, dtype=np.float64)
-    commanded = np.clip(np.rint(intensity * g), C.MIN_VELOCITY, C.MAX_VELOCITY)
+    commanded = np.clip(np.rint(c * g), C.MIN_VELOCITY, C.MAX_VELOCITY)
     return np.where(g > 0, commanded, 0).astype(np.int64)
 
 
@@ -101,11 +106,25 @@ class ScoreTargets:
     def notes(self) -> Iterator[ScoreNote]:
         """Every written note, in step order then key order: where it starts, where it ends
         (the key released, or struck afresh), its written velocity."""
+        for row in self.note_table.tolist():
+            yield ScoreNote(*row)
+
+    @cached_property
+    def note_table(self) -> np.ndarray:
+        """`notes()` as an (N, 4) array of step, end, key, written (scanned once)."""
+        rows = []
         for t, k in zip(*np.nonzero(self.onset_velocity)):
             end = t + 1
             while end < self.steps and self.active[end, k] and not self.onset_velocity[end, k]:
                 end += 1
-            yield ScoreNote(int(t), int(end), int(k), int(self.onset_velocity[t, k]))
+            rows.append((t, end, k, self.onset_velocity[t, k]))
+        return np.array(rows, dtype=np.int64).reshape(-1, 4)
+
+    def commanded(self, intensity) -> np.ndarray:
+        """g_cmd of every written note (in `notes()` order) under c at its step: `intensity`
+        is one c, or the c of the steps so far (`intensity_per_step`)."""
+        table = self.note_table
+        return command_velocity(table[:, 3], self.intensity_per_step(intensity)[table[:, 0]])
 
     def intensity_per_step(self, given) -> np.ndarray:
         """c at every step from the c of the steps played so far (or one float): steps not

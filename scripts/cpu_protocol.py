@@ -25,7 +25,7 @@ from typing import Dict, List, Optional
 
 from cantabile_core import checkpoints, launch
 from cantabile_core.protocols import PROTOCOLS
-from cantabile_core.train import core_share
+from cantabile_core.rl.hardware import core_share
 
 RETRIES = launch.MAX_ATTEMPTS - 1
 LIVE_S = 180  # a training run appends an episode row every 30-45 s at cpu-protocol speed

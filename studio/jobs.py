@@ -22,7 +22,7 @@ from typing import Dict, List, Optional
 from cantabile_core import checkpoints, launch
 from cantabile_core.files import atomic_write_bytes
 from cantabile_core.protocols import MAX_STEPS, METHODS
-from cantabile_core.train import core_share
+from cantabile_core.rl.hardware import core_share
 
 TERMINAL = ("done", "failed", "cancelled")
 JOB_ID = re.compile(r"\d{8}-\d{6}-[0-9a-f]{4}")  # what `submit` generates: the only names a request may reach

@@ -29,6 +29,18 @@ MAX_UPLOADS = 50  # kept uploads, oldest removed first (never the one playing)
 MAX_UPLOADS_BYTES = 50 * 2**20
 LISTING_TTL_S = 2.0
 _SAFE = re.compile(r"[^A-Za-z0-9_-]+")
+UPLOAD_PREFIX = "upload:"  # an uploaded song's studio name is the prefix and its file's stem
+
+
+def upload_name(stem: str) -> str:
+    """The studio's name for the upload stored as `stem` (plus its suffix). A checkpoint trained on it
+    records the stem (`cantabile train` is given the file's path and names the song by its stem)."""
+    return UPLOAD_PREFIX + stem
+
+
+def upload_stem(name: str) -> Optional[str]:
+    """The stored file's stem of an uploaded song's studio name, or None for a bundled song."""
+    return name[len(UPLOAD_PREFIX):] if name.startswith(UPLOAD_PREFIX) else None
 
 
 class LibraryError(ValueError):
@@ -151,15 +163,15 @@ class Library:
         this library published or removed an upload."""
         now = time.monotonic()
         if self._song_listing is None or now - self._song_listing[0] > LISTING_TTL_S:
-            uploaded = sorted(f"upload:{p.stem}" for p in self.uploads.iterdir() if p.suffix in UPLOAD_SUFFIXES)
+            uploaded = sorted(upload_name(p.stem) for p in self.uploads.iterdir() if p.suffix in UPLOAD_SUFFIXES)
             self._song_listing = (now, list(songs.BUNDLED) + uploaded)
         return list(self._song_listing[1])
 
     def load_song(self, name: str) -> songs.Song:
         if name in songs.BUNDLED:
             return songs.load(name)
-        if name.startswith("upload:"):
-            path = self._upload_path(name[len("upload:") :])
+        if upload_stem(name) is not None:
+            path = self._upload_path(upload_stem(name))
             if path is not None:
                 song = songs.load(str(path))
                 return songs.Song(name, song.midi, f"uploaded {path.suffix[1:]} ({path.stem})")
@@ -199,12 +211,12 @@ class Library:
         os.replace(incoming, self.uploads / f"{stem}{suffix}")
         self._enforce_quota(keep)
         self._song_listing = None  # the listing changed
-        return f"upload:{stem}", info
+        return upload_name(stem), info
 
     def _enforce_quota(self, keep: Optional[str]) -> None:
         files = sorted((p for p in self.uploads.iterdir() if p.is_file() and p.suffix in UPLOAD_SUFFIXES),
                        key=lambda p: p.stat().st_mtime)
-        kept = self._upload_path(keep[len("upload:") :]) if keep and keep.startswith("upload:") else None
+        kept = self._upload_path(upload_stem(keep)) if keep and upload_stem(keep) is not None else None
         total = sum(p.stat().st_size for p in files)
         for path in list(files[:-1]):  # the newest (just accepted) always stays
             if len(files) <= MAX_UPLOADS and total <= MAX_UPLOADS_BYTES:
@@ -248,13 +260,14 @@ class Library:
     @staticmethod
     def checkpoint_song_name(song_name: str) -> str:
         """The name a checkpoint records for a studio song (uploads train under their file stem)."""
-        return song_name.split(":", 1)[-1]
+        stem = upload_stem(song_name)
+        return song_name if stem is None else stem
 
     def train_argument(self, song_name: str) -> str:
         """What `cantabile train --song` needs for a studio song."""
-        if song_name.startswith("upload:"):
+        if upload_stem(song_name) is not None:
             self.load_song(song_name)  # validates
-            return str(self._upload_path(song_name[len("upload:") :]))
+            return str(self._upload_path(upload_stem(song_name)))
         return song_name
 
     @staticmethod

@@ -17,7 +17,7 @@ import socket
 import sys
 import threading
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Union
 
 from fastapi import FastAPI, File, HTTPException, Request, UploadFile
 from fastapi.concurrency import run_in_threadpool
@@ -48,15 +48,17 @@ STREAM_RETRY_MS = 1000  # how soon a browser reconnects a dropped stream
 class Studio:
     """The studio's state: one live session (shared by every tab), the library, the jobs."""
 
-    def __init__(self, song: str, data_dir: Path, checkpoint: Optional[Path] = None, viser_port: Optional[int] = None,
-                 host: str = "127.0.0.1", max_jobs: int = 1, policy_id: Optional[str] = None, autoplay: bool = False):
-        """With `autoplay` off (the command's way) the performance waits at step 0 until a
+    def __init__(self, song: Union[str, songs.Song], data_dir: Path, checkpoint: Optional[Path] = None,
+                 viser_port: Optional[int] = None, host: str = "127.0.0.1", max_jobs: int = 1,
+                 policy_id: Optional[str] = None, autoplay: bool = False, library: Optional[Library] = None):
+        """`song` is a name, or the song `library` (a Library on `data_dir`) already loaded.
+        With `autoplay` off (the command's way) the performance waits at step 0 until a
         page presses Play (the page does so once its 3D view has loaded)."""
         import viser
 
         self.host = host
         self.autoplay = autoplay
-        self.library = Library(data_dir, checkpoint)
+        self.library = library if library is not None else Library(data_dir, checkpoint)
         shutil.rmtree(self.library.data_dir / "renders", ignore_errors=True)  # caches; a killed render left half of one
         self.jobs = JobManager(self.library.jobs_dir, max_jobs)
         self.viser = viser.ViserServer(host=host, port=viser_port or free_port(host), verbose=False)
@@ -67,8 +69,9 @@ class Studio:
         self.video = VideoExport(self.library.data_dir / "video")
         self.session: Optional[LiveSession] = None
         self.renders = {}
-        song_obj = self.library.load_song(song)
-        policy = self.library.policy(song, policy_id) if policy_id else self.library.default_policy(song)
+        song_obj = self.library.load_song(song) if isinstance(song, str) else song
+        name = song_obj.name
+        policy = self.library.policy(name, policy_id) if policy_id else self.library.default_policy(name)
         self._start(song_obj, policy, 1.0)
 
     def _start(self, song, policy, intensity: float) -> None:
@@ -457,21 +460,21 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     library = Library(args.data_dir, args.checkpoint)
     try:
-        library.load_song(args.song)
+        song = library.load_song(args.song)
     except LibraryError as error:
         print(f"cantabile-studio: error: {error}", file=sys.stderr)
         return 2
     if args.checkpoint is not None:
         try:
-            config = checkpoints.load_checkpoint(args.checkpoint).config
+            config = checkpoints.read_config(args.checkpoint)  # the weights are read once, by the session
         except checkpoints.CheckpointError as error:
             print(f"cantabile-studio: error: {error}", file=sys.stderr)
             return 2
         if config["song"] != Library.checkpoint_song_name(args.song):
             print(f"cantabile-studio: error: {args.checkpoint} was trained on {config['song']!r}, not {args.song!r}", file=sys.stderr)
             return 2
-    studio = Studio(args.song, args.data_dir, args.checkpoint, args.viser_port, args.host, args.max_jobs,
-                    "cli" if args.checkpoint else None)
+    studio = Studio(song, args.data_dir, args.checkpoint, args.viser_port, args.host, args.max_jobs,
+                    "cli" if args.checkpoint else None, library=library)
     # Bind before announcing the URL, so whoever waits for it can connect at once.
     sock = socket.socket(socket.AF_INET6 if ":" in args.host else socket.AF_INET)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)

@@ -19,7 +19,7 @@ import numpy as np
 
 from cantabile_core import metrics, performance as perf_io, rollout
 from cantabile_core import constants as C
-from cantabile_core.targets import check_intensity, command_velocity
+from cantabile_core.targets import check_intensity
 
 from studio.library import NO_POLICY, PolicyEntry
 from studio.scene import NEAR_STEPS, PianoScene, classify
@@ -73,6 +73,11 @@ class LiveSession:
         self._pending_lock = threading.Lock()
         self._stop = threading.Event()
         self._on_finish: List[Callable[["LiveSession"], None]] = []
+        # What the page reads, cached as (the key it was computed for, the value).
+        self._notes_cache: Optional[Tuple] = None
+        self._window_cache: Optional[Tuple] = None
+        self._onsets_cache: Optional[Tuple] = None
+        self._totals_cache: Optional[Tuple] = None
         self._reset_state()
         self._thread = threading.Thread(target=self._loop, name="cantabile-performance", daemon=True)
         self._thread.start()
@@ -228,8 +233,7 @@ class LiveSession:
         step). Cached: they change only when c does (`notes_version`), not every step."""
         with self.lock:
             key = (self.notes_version, self._pending_intensity)
-            cached = getattr(self, "_notes_cache", None)
-            if cached is None or cached[0] != key:
+            if self._notes_cache is None or self._notes_cache[0] != key:
                 self._notes_cache = (key, self._score_notes())
             return self._notes_cache[1]
 
@@ -250,37 +254,31 @@ class LiveSession:
         if start == 0 and end >= self.env.steps_per_episode:
             return notes
         key = (id(notes), start, end)
-        cached = getattr(self, "_window_cache", None)
-        if cached is None or cached[0] != key:
+        if self._window_cache is None or self._window_cache[0] != key:
             self._window_cache = (key, [n for n in notes if n["step"] < end and n["end"] > start])
         return self._window_cache[1]
 
     def _score_onsets(self):
         """The score notes as (step, key, target) in step order, and their steps (for bisect)."""
         notes = self.score_notes()
-        cached = getattr(self, "_onsets_cache", None)
-        if cached is None or cached[0] is not notes:
+        if self._onsets_cache is None or self._onsets_cache[0] is not notes:
             self._onsets_cache = (notes, [(n["step"], n["key"], n["target"]) for n in notes], [n["step"] for n in notes])
         return self._onsets_cache[1], self._onsets_cache[2]
 
     def _score_notes(self) -> List[Dict]:
         targets = self.env.task.targets
-        history = self.env.task.performance.intensity
-        current = self.intensity
-        notes = []
-        for note in targets.notes():
-            c = history[note.step] if note.step < len(history) else current
-            notes.append({"step": note.step, "end": note.end, "key": note.key, "pitch": note.key + C.MIN_MIDI_PITCH,
-                          "written": note.written, "target": int(command_velocity([note.written], c)[0])})
-        return notes
+        # c of the steps played so far, then the current c for every step still to come.
+        commanded = targets.commanded(list(self.env.task.performance.intensity) + [self.intensity])
+        return [{"step": step, "end": end, "key": key, "pitch": key + C.MIN_MIDI_PITCH, "written": written,
+                 "target": target} for (step, end, key, written), target in zip(targets.note_table.tolist(),
+                                                                                 commanded.tolist())]
 
     def totals(self) -> Dict:
         """Running Note F1, Onset F1, Velocity MAE and Velocity F1 up to the current step
         (computed once per control step, however many pages poll)."""
         with self.lock:
             key = (self.generation, len(self.key_states), self.notes_version)
-            cached = getattr(self, "_totals_cache", None)
-            if cached is None or cached[0] != key:
+            if self._totals_cache is None or self._totals_cache[0] != key:
                 self._totals_cache = (key, self._totals())
             return self._totals_cache[1]
 

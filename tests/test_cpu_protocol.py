@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from cantabile_core import checkpoints, cli, protocols, train
+from cantabile_core import checkpoints, cli, protocols
+from cantabile_core.rl import train
 
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("cpu_protocol", ROOT / "scripts" / "cpu_protocol.py")

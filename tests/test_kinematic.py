@@ -179,7 +179,8 @@ MIN_TWINKLE_NOTE_F1 = 0.5
 
 @pytest.mark.slow
 def test_a_residual_on_the_kinematic_base_trains_and_refuses_a_changed_calibration(tmp_path, monkeypatch):
-    from cantabile_core import checkpoints, evaluation, train
+    from cantabile_core import checkpoints, evaluation
+    from cantabile_core.rl import train
 
     out = tmp_path / "run"
     config = train.TrainConfig(song="twinkle", method="residual", base="kinematic", out=out, steps=300,

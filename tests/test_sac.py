@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from cantabile_core import hardware, layers, learner_state, sac
+from cantabile_core.rl import hardware, layers, learner_state, sac, speed
 
 
 class PointMass:
@@ -80,19 +80,19 @@ def _random_batch(obs_dim, act_dim, sparse, batch=64, seed=0):
 def test_fast_learner_matches_plain(bf16, compiled):
     obs_dim, act_dim, sparse = 40, 5, list(range(0, 30))
     fast = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim),
-                          options=sac.LearnerOptions(bf16=bf16, compile=compiled), sparse_columns=sparse, seed=1)
+                          options=speed.LearnerOptions(bf16=bf16, compile=compiled), sparse_columns=sparse, seed=1)
     plain = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim),
-                           options=sac.LearnerOptions.plain(), sparse_columns=sparse, seed=2)
+                           options=speed.LearnerOptions.plain(), sparse_columns=sparse, seed=2)
     for a, b in ((fast.actor, plain.actor), (fast.critic, plain.critic), (fast.target_critic, plain.target_critic)):
         layers.copy_weights(a, b)
     batch = _random_batch(obs_dim, act_dim, sparse)
     tol = 5e-2 if bf16 else 1e-5
     with torch.no_grad():
-        q_fast = fast.critic(fast._inputs(batch.obs), batch.action)
+        q_fast = fast.critic(fast.inputs(batch.obs), batch.action)
         q_plain = plain.critic(batch.obs, batch.action)
         if not bf16:
             assert torch.allclose(q_fast, q_plain, atol=tol)
-            assert torch.allclose(fast.actor.mean_action(fast._inputs(batch.obs)), plain.actor.mean_action(batch.obs), atol=tol)
+            assert torch.allclose(fast.actor.mean_action(fast.inputs(batch.obs)), plain.actor.mean_action(batch.obs), atol=tol)
     # The same update (same noise) moves both to the same weights. Compiled code draws its
     # noise with its own generator unless told to fall back to eager's, as here.
     import torch._inductor.config as inductor_config
@@ -162,10 +162,10 @@ def test_learner_state_resumes_across_first_layer_layouts(source_sparse):
     back: the same weights, the same Adam moments, hence the same next update."""
     sparse = list(range(0, 30))
     fp32 = dict(bf16=False)
-    source = _trained_learner(sac.LearnerOptions(sparse_first_layer=source_sparse, **fp32), sparse)
-    target = _trained_learner(sac.LearnerOptions(sparse_first_layer=not source_sparse, **fp32), sparse, seed=5, updates=0)
+    source = _trained_learner(speed.LearnerOptions(sparse_first_layer=source_sparse, **fp32), sparse)
+    target = _trained_learner(speed.LearnerOptions(sparse_first_layer=not source_sparse, **fp32), sparse, seed=5, updates=0)
     assert (source.split is None) != (target.split is None)
-    target.load_state_tensors(source.state_tensors())
+    learner_state.load_state_tensors(target, learner_state.state_tensors(source))
     assert target.updates == source.updates == 2
     batch = _random_batch(40, 5, sparse, seed=9)
     losses = []
@@ -180,13 +180,13 @@ def test_learner_state_resumes_across_first_layer_layouts(source_sparse):
 
 def test_legacy_learner_state_still_loads_in_its_own_layout():
     sparse = list(range(0, 30))
-    options = sac.LearnerOptions(bf16=False)
+    options = speed.LearnerOptions(bf16=False)
     source = _trained_learner(options, sparse)
     legacy = _legacy_state(source)
-    assert learner_state.is_legacy_state(legacy) and not learner_state.is_legacy_state(source.state_tensors())
+    assert learner_state.is_legacy_state(legacy) and not learner_state.is_legacy_state(learner_state.state_tensors(source))
     target = _trained_learner(options, sparse, seed=5, updates=0)
-    target.load_state_tensors(legacy)
-    a, b = source.state_tensors(), target.state_tensors()
+    learner_state.load_state_tensors(target, legacy)
+    a, b = learner_state.state_tensors(source), learner_state.state_tensors(target)
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
@@ -200,8 +200,8 @@ def test_legacy_learner_state_still_loads_in_its_own_layout():
 
 def test_sparse_learner_acts_on_plain_observations():
     obs_dim, act_dim, sparse = 40, 5, list(range(0, 30))
-    learner = _trained_learner(sac.LearnerOptions(bf16=False), sparse, updates=0)
-    plain = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), options=sac.LearnerOptions.plain(), seed=2)
+    learner = _trained_learner(speed.LearnerOptions(bf16=False), sparse, updates=0)
+    plain = sac.SACLearner(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), options=speed.LearnerOptions.plain(), seed=2)
     layers.copy_weights(learner.actor, plain.actor)
     obs = _random_batch(obs_dim, act_dim, sparse).obs[0].numpy()
     assert np.allclose(learner.act(obs, deterministic=True), plain.act(obs, deterministic=True), atol=1e-5)

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from cantabile_core import checkpoints, hardware, residual, rollout, sac, train
+from cantabile_core import checkpoints, residual, rollout
+from cantabile_core.rl import hardware, sac, train
 from cantabile_core import songs as songs_lib
 from cantabile_core.env import CantabileEnv, TaskConfig, make_env
 

@@ -57,7 +57,7 @@ def add_commands(sub) -> None:
 
 
 def cmd_train(args) -> int:
-    from cantabile_core import sac, train  # torch and MuJoCo: 4 s
+    from cantabile_core.rl import sac, train  # torch and MuJoCo: 4 s
 
     song = load_song(args.song)  # validates the name before any work starts
     sac_config = sac.SACConfig() if args.warmup is None else sac.SACConfig(warmup_steps=args.warmup)

@@ -33,6 +33,15 @@ class Song:
     def has_fingering(self) -> bool:
         return self.midi.has_fingering()
 
+    def without_fingering(self) -> "Song":
+        """The same notes with their fingering labels removed, to play or train as if the
+        score had none."""
+        seq = type(self.midi.seq)()
+        seq.CopyFrom(self.midi.seq)
+        for note in seq.notes:
+            note.part = 0
+        return Song(self.name, midi_file.MidiFile(seq=seq), self.source + " (fingering hidden)")
+
     def info(self) -> "SongInfo":
         velocities = np.array([n.velocity for n in self.midi.seq.notes], dtype=np.float64)
         return SongInfo(

@@ -7,12 +7,12 @@ parameter name, not position. A legacy state (saved before this format: moments 
 parameter index, first layers in the layout they trained in) still loads.
 """
 
-from typing import Dict
+from typing import Dict, Tuple
 
 import torch
 from torch import nn
 
-from cantabile_core.layers import InputLayer
+from cantabile_core.rl.layers import InputLayer
 
 
 def state_tensors(learner) -> Dict[str, torch.Tensor]:
@@ -23,11 +23,11 @@ def state_tensors(learner) -> Dict[str, torch.Tensor]:
     by the eager (sparse) learner resumes in the compiled (dense) one and back.
     """
     out = {"state_format": torch.tensor([STATE_FORMAT])}
-    for prefix, module in learner._modules().items():
+    for prefix, module in _networks(learner).items():
         for k, v in _join_inputs(module, module.state_dict()).items():
             out[f"{prefix}.{k}"] = v
     out["log_alpha"] = learner.log_alpha.detach().reshape(1)
-    owners, modules = learner._owners(), learner._modules()
+    owners, modules = _owners(learner), _networks(learner)
     for opt_name, opt in learner.optimizers.items():
         moments: Dict[str, Dict[str, Dict[str, torch.Tensor]]] = {}  # network -> moment -> {param: tensor}
         for group in opt.param_groups:
@@ -53,7 +53,7 @@ def load_state_tensors(learner, tensors: Dict[str, torch.Tensor]) -> None:
     legacy = is_legacy_state(tensors)
     if not legacy and int(tensors["state_format"][0]) != STATE_FORMAT:
         raise ValueError(f"learner state format {int(tensors['state_format'][0])}; this version reads {STATE_FORMAT}")
-    modules = learner._modules()
+    modules = _networks(learner)
     for prefix, module in modules.items():
         state = {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
         module.load_state_dict(_part_inputs(module, state))  # a legacy state has nothing to part
@@ -71,7 +71,7 @@ def _moments_by_name(learner, tensors, opt_name: str, opt) -> Dict[int, Dict[str
     step = tensors.get(f"optim.{opt_name}.step")
     if step is None:  # never stepped
         return {}
-    modules, owners = learner._modules(), learner._owners()
+    modules, owners = _networks(learner), _owners(learner)
     by_network: Dict[str, Dict[str, Dict[str, torch.Tensor]]] = {}
     head = f"optim.{opt_name}."
     for key, v in tensors.items():
@@ -111,6 +111,17 @@ def _moments_by_index(tensors, opt_name: str) -> Dict[int, Dict[str, torch.Tenso
 
 
 STATE_FORMAT = 2  # 2: layout-free (first layers joined, moments by parameter name)
+
+
+def _networks(learner) -> Dict[str, nn.Module]:
+    return {"actor": learner.actor, "critic": learner.critic, "target_critic": learner.target_critic}
+
+
+def _owners(learner) -> Dict[int, Tuple[str, str]]:
+    """id(parameter) -> (network, parameter name)."""
+    owners = {id(p): (prefix, name) for prefix, m in _networks(learner).items() for name, p in m.named_parameters()}
+    owners[id(learner.log_alpha)] = ("log_alpha", "")
+    return owners
 
 
 def is_legacy_state(tensors: Dict[str, torch.Tensor]) -> bool:

@@ -3,8 +3,8 @@
 - A first layer that applies the sparse look-ahead inputs as a sum of the weight columns
   of their non-zero entries (`InputLayer` with an `ObservationSplit`), instead of a dense
   matmul over mostly zeros.
-- An ensemble of MLPs as one batched matmul (`EnsembleLinear`, `EnsembleLayerNorm`), so
-  the twin critics cost one pass.
+- An ensemble of MLPs as one batched matmul (`EnsembleLinear`, `EnsembleLayerNorm`,
+  assembled into `MLP`), so the twin critics cost one pass.
 - `copy_weights` and `export_actor_state` move weights between the fast and the plain
   layouts; `tests/test_sac.py` checks that both compute the same function.
 """
@@ -180,6 +180,29 @@ class EnsembleLayerNorm(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.layer_norm(x, x.shape[-1:]) * self.weight + self.bias
+
+
+class MLP(nn.Module):
+    """`members` independent GELU MLPs (`num_layers` hidden layers of `hidden_dim` units,
+    LayerNorm before each GELU if asked) evaluated as one batched computation."""
+
+    def __init__(self, obs_dim, extra_dim, out_dim, hidden_dim, num_layers, members, split, layer_norm):
+        super().__init__()
+        self.input = InputLayer(obs_dim, extra_dim, hidden_dim, members, split)
+        self.hidden = nn.ModuleList(EnsembleLinear(hidden_dim, hidden_dim, members) for _ in range(num_layers - 1))
+        self.norms = (nn.ModuleList(EnsembleLayerNorm(hidden_dim, members) for _ in range(num_layers))
+                      if layer_norm else None)
+        self.output = EnsembleLinear(hidden_dim, out_dim, members)
+
+    def forward(self, obs, extra=None) -> torch.Tensor:
+        x = self.input(obs, extra)
+        for i, layer in enumerate([None, *self.hidden]):
+            if layer is not None:
+                x = layer(x)
+            if self.norms is not None:
+                x = self.norms[i](x)
+            x = F.gelu(x)
+        return self.output(x)
 
 
 def copy_weights(source: nn.Module, target: nn.Module) -> None:

@@ -96,6 +96,11 @@ class ReplayBuffer:
         n = self.size
         return self.next_slot[:n] != NO_SLOT
 
+    def restart_episodes(self) -> None:
+        """Forgets the episodes being recorded (a resumed run restarts them): their last
+        transitions keep no next observation, so they are never sampled."""
+        self._open = {}
+
     @property
     def transitions(self) -> int:
         return int(np.count_nonzero(self.valid()))
