@@ -15,7 +15,7 @@ NUM_KEYS = 88  # A0 (MIDI 21) .. C8 (MIDI 108).
 MIN_MIDI_PITCH = 21
 MAX_MIDI_PITCH = 108
 
-# Velocity map v = clip((|omega| - OMEGA_MIN) / (OMEGA_MAX - OMEGA_MIN) * 126, 0, 126) + 1.
+# Velocity map (Eq. 2, sensing.py) v = clip((|omega| - OMEGA_MIN) / (OMEGA_MAX - OMEGA_MIN) * 126, 0, 126) + 1.
 # OMEGA_MIN: below this angular speed a key press is a silent "ghost" press (the
 # 5th percentile of crossing speeds under random actions is 0.85 rad/s).
 OMEGA_MIN = 0.39  # rad/s

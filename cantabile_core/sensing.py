@@ -4,7 +4,7 @@ An *executed onset* is a key that newly becomes active (crosses RoboPianist's pr
 threshold, 0.5 deg from the bottom) during a control step. Its angular speed omega is
 read at the physics substep where it crosses, not at the control rate (sampling at
 20 Hz misses about a quarter of onsets and reads a third of the rest while the key is
-already bouncing back), and mapped to a realised MIDI velocity
+already bouncing back), and mapped to a realised MIDI velocity (the method's Eq. 2)
 
     v = clip((|omega| - omega_min) / (omega_max - omega_min) * 126, 0, 126) + 1,
 
