@@ -7,7 +7,8 @@ import pytest
 
 from cantabile_core import constants as C
 from cantabile_core.rewards import onset_reward, rho, velocity_reward
-from cantabile_core.targets import command_velocity
+from cantabile_core.env import first_strikes
+from cantabile_core.targets import ScoreTargets, command_velocity
 from cantabile_core.sensing import omega_to_velocity
 
 
@@ -78,6 +79,35 @@ def test_intensity_command_clips_and_keeps_zeros():
     assert command_velocity([80], 1.0).tolist() == [80]
     with pytest.raises(ValueError, match="positive"):
         command_velocity([80], 0.0)
+
+
+def test_intensity_command_takes_one_c_per_target():
+    assert command_velocity([100, 100, 0], [0.5, 1.5, 1.0]).tolist() == [50, 127, 0]
+    with pytest.raises(ValueError, match="positive number, got -1.0"):
+        command_velocity([80, 80], [1.0, -1.0])
+
+
+def _two_note_score():
+    """Key 3 struck at step 0 (g 100) and held to step 2; key 5 struck at step 2 (g 40)."""
+    active = np.zeros((4, C.NUM_KEYS), dtype=bool)
+    velocity = np.zeros((4, C.NUM_KEYS), dtype=np.int64)
+    active[0:2, 3], velocity[0, 3] = True, 100
+    active[2:4, 5], velocity[2, 5] = True, 40
+    return ScoreTargets(active, velocity, np.zeros(4, dtype=np.int64), np.full((4, C.NUM_KEYS), -1))
+
+
+def test_every_notes_commanded_target_uses_c_at_its_step():
+    targets = _two_note_score()
+    assert [tuple(n) for n in targets.notes()] == [(0, 2, 3, 100), (2, 4, 5, 40)]
+    assert targets.commanded(1.2).tolist() == [120, 48]
+    # c was 0.5 at steps 0-1; the steps not yet played keep the last c given (1.5).
+    assert targets.commanded([0.5, 0.5, 1.5]).tolist() == [50, 60]
+    assert targets.commanded([0.5]).tolist() == [50, 20]
+
+
+def test_a_key_struck_twice_in_a_step_counts_its_first_strike():
+    assert first_strikes([(40, 30), (41, 90), (40, 70)]) == {40: 30, 41: 90}
+    assert first_strikes([]) == {}
 
 
 def test_constants_are_the_methods():

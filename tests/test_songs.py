@@ -17,6 +17,15 @@ def test_bundled_songs_load_with_fingering():
         assert info.notes > 0 and info.duration_s > 0 and song.has_fingering, name
 
 
+def test_a_song_without_its_fingering_keeps_its_notes():
+    song = songs.load("twinkle")
+    hidden = song.without_fingering()
+    assert song.has_fingering and not hidden.has_fingering
+    assert [(n.pitch, n.start_time, n.velocity) for n in hidden.midi.seq.notes] == \
+        [(n.pitch, n.start_time, n.velocity) for n in song.midi.seq.notes]
+    assert song.has_fingering  # the original is untouched
+
+
 def test_clair_de_lune_is_expressive_and_fingered():
     song = songs.load("clair_de_lune")
     info = song.info()
