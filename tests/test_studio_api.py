@@ -441,7 +441,8 @@ def test_listing_policies_reads_no_weights(tmp_path, monkeypatch):
     monkeypatch.setattr(checkpoints, "load_file", lambda path, *a, **k: read.append(path) or real(path, *a, **k))
     studio = Studio("nocturne", tmp_path)
     try:
-        read.clear()  # what the start itself loaded (the default policy) does not count
+        assert len(read) == 1, f"the start read {read}"  # the default policy's weights, once
+        read.clear()
         client = TestClient(create_app(studio, PORT), base_url=BASE)
         policies = client.get("/api/state").json()["policies"]
         assert sum(p["source"] == "shipped" for p in policies) >= 5
