@@ -11,9 +11,10 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from cantabile_core import checkpoints, metrics, rollout
+from cantabile_core import constants as C
 from cantabile_core.env import CantabileEnv
 
-SWEEP = tuple(np.round(np.arange(0.5, 1.5001, 0.1), 2))
+SWEEP = tuple(np.round(np.arange(C.INTENSITY_MIN, C.INTENSITY_MAX + 1e-4, 0.1), 2))
 
 
 class EvalError(ValueError):
