@@ -485,5 +485,6 @@ def test_a_long_songs_roll_is_sent_a_window_at_a_time(tmp_path):
 
 def test_the_default_policy_is_the_shipped_residual_on_the_kinematic_base_where_one_ships(tmp_path):
     library = Library(tmp_path, None)
-    assert library.default_policy("nocturne").id == "shipped:residual_kinematic"  # RESULTS.md: above its base
-    assert library.default_policy("clair_de_lune").id == "kinematic"  # none ships for it yet
+    for song in ("nocturne", "clair_de_lune"):  # RESULTS.md: each above its base in Note F1 and Velocity F1
+        assert library.default_policy(song).id == "shipped:residual_kinematic", song
+    assert library.default_policy("twinkle").id == "kinematic"  # none ships for it
