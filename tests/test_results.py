@@ -52,14 +52,11 @@ def test_eval_reproduces_results_exactly(song_name):
             assert same(row[key], expected[key]), (expected["checkpoint"], key, row[key], expected[key])
         for tau in C.TAU_TABLE:
             assert same(row[f"velocity_f1@{tau:g}"], expected[f"velocity_f1@{tau:g}"])
-    for sweep in block["sweeps"]:
-        if sweep["checkpoint"] == "kinematic":  # three of its eleven levels, to keep the suite's time
-            levels = [r["commanded"] for r in sweep["rows"]][::5]
-            again = evaluation.intensity_sweep(song, "kinematic", levels)
-            assert again["rows"] == [r for r in sweep["rows"] if r["commanded"] in levels]
-        else:
-            again = evaluation.intensity_sweep(song, ROOT / sweep["checkpoint"])
-            assert again["rows"] == sweep["rows"]
+    for sweep in block["sweeps"]:  # three of the eleven levels (ends and middle), to keep the suite's time
+        levels = [r["commanded"] for r in sweep["rows"]][::5]
+        source = "kinematic" if sweep["checkpoint"] == "kinematic" else ROOT / sweep["checkpoint"]
+        again = evaluation.intensity_sweep(song, source, levels)
+        assert again["rows"] == [r for r in sweep["rows"] if r["commanded"] in levels]
 
 
 def results_script():

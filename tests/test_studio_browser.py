@@ -421,17 +421,19 @@ def test_page_loads_and_scene_draws(page, studio, artifacts_dir):
     later, step1 = scene_pixels(frame), studio.api("/api/state")["step"]
     changed = float((np.asarray(later) != np.asarray(first)).any(axis=2).mean()) if later.size == first.size else 1.0
     print(f"scene pixels changed between steps {step0} and {step1}: {changed:.2%}")
-    save_screenshot(page, artifacts_dir / "studio.png")
     assert step1 > step0
     assert changed > 0.001, "the 3D scene did not change while the performance played"
     assert progress_step(page) > 0
     # The page follows the pushed stream: its numbers move with no polling of the API.
+    # Checked before the screenshot, which can take longer than the rest of the song on a
+    # loaded machine with software WebGL.
     assert page.evaluate("view.streaming") is True
     polls = []
     page.on("request", lambda r: polls.append(r.url) if "/api/state" in r.url or "/api/roll" in r.url else None)
     before = progress_step(page)
     time.sleep(2)
     assert progress_step(page) > before and not polls, f"the page polled: {polls[:3]}"
+    save_screenshot(page, artifacts_dir / "studio.png")
     assert not page.errors, f"JavaScript errors on the page: {page.errors}"
 
 
