@@ -80,7 +80,7 @@ class MinkSolver:
         hands = (env.task.right_hand, env.task.left_hand)
         names = [site.full_identifier for hand in hands for site in hand.fingertip_sites]
         self.tasks = [mink.FrameTask(name, "site", position_cost=1.0, orientation_cost=0.0) for name in names]
-        self.posture = mink.PostureTask(model, cost=kinematic.POSTURE_WEIGHT)
+        self.posture = mink.PostureTask(model, cost=pianist.plan.posture_weight)
         self.limits = [mink.ConfigurationLimit(model)]
         self.pianist = pianist
 
@@ -92,9 +92,9 @@ class MinkSolver:
         for task, target in zip(self.tasks, targets):
             task.set_target(mink.SE3.from_translation(target))
         dt = 1.0
-        for _ in range(kinematic.IK_ITERATIONS):
+        for _ in range(self.pianist.plan.ik_iterations):
             velocity = mink.solve_ik(self.configuration, self.tasks + [self.posture], dt, solver="daqp",
-                                     damping=kinematic.IK_DAMPING, limits=self.limits)
+                                     damping=self.pianist.plan.ik_damping, limits=self.limits)
             self.configuration.integrate_inplace(velocity, dt)
 
 

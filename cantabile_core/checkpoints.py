@@ -16,7 +16,7 @@ new one, never a mix (a mismatch is detected and reported).
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, Union
+from typing import Callable, Dict, Optional, Union
 
 import numpy as np
 import torch
@@ -38,32 +38,39 @@ class CheckpointError(ValueError):
 
 
 # A residual's base that is not stored as weights: the score-driven pianist, rebuilt from
-# the song. Its config records the strike calibration's hash and the controller's
-# constants, so a residual trained on one calibration is never replayed on another.
+# the song. Its config records the strike calibration's hash and the controller plan's
+# fingerprint, so a residual is replayed on the plan it was trained on (`kinematic.PLANS`
+# keeps every plan a residual may have learnt on) and never on another calibration.
 KINEMATIC_BASE = "kinematic"
 
 
 def kinematic_base_config(song_name: str) -> dict:
+    """The base config of a residual trained now: on the current plan (`kinematic.PLAN`)."""
     return {"path": KINEMATIC_BASE, "method": KINEMATIC_BASE, "steps": 0, "song": song_name,
-            "kinematic": kinematic.fingerprint()}
+            "plan": kinematic.PLAN.version, "kinematic": kinematic.fingerprint()}
+
+
+def kinematic_plan(base: dict) -> "kinematic.Plan":
+    """The plan a residual's kinematic base was built with; refuses one that no known
+    plan or another strike calibration built."""
+    try:
+        return kinematic.plan_of(base.get("kinematic", {}))
+    except ValueError as error:
+        raise CheckpointError(f"{error}; retrain the residual on the current kinematic pianist") from None
 
 
 def check_kinematic_base(base: dict) -> None:
-    """Refuses a residual whose kinematic base was calibrated or tuned differently."""
-    saved, now = base.get("kinematic", {}), kinematic.fingerprint()
-    changed = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-    if changed:
-        raise CheckpointError(
-            f"its kinematic base was built with another {' and '.join(changed)} "
-            f"(saved {[saved.get(k) for k in changed]}, now {[now.get(k) for k in changed]}); "
-            "retrain the residual on the current kinematic pianist"
-        )
+    """Refuses a residual whose kinematic base was calibrated or planned differently from
+    any plan this package keeps."""
+    kinematic_plan(base)
 
 
-def kinematic_base(env):
-    """The frozen kinematic base for `env` (the pianist needs the env's physics after a reset)."""
+def kinematic_base(env, base: Optional[dict] = None):
+    """The frozen kinematic base for `env`: at the plan `base` (a residual's saved base
+    config) records, else the current one (the pianist needs the env's physics after a reset)."""
     env.reset()
-    return kinematic.KinematicPianist(env)
+    plan = kinematic_plan(base) if base is not None else kinematic.PLAN
+    return kinematic.KinematicPianist(env, plan=plan)
 
 
 @dataclass
@@ -197,8 +204,7 @@ def policy_from(config: dict, tensors: Dict[str, torch.Tensor], env) -> Callable
     if config.get("residual"):
         res = config["residual"]
         if res["base"]["method"] == KINEMATIC_BASE:
-            check_kinematic_base(res["base"])
-            base = kinematic_base(env)
+            base = kinematic_base(env, res["base"])
         else:
             base = build_actor(config, tensors, "base")
         actor = build_actor(config, tensors, "actor", residual_actor=True)

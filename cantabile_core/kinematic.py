@@ -33,6 +33,7 @@ reached, so a finger held back by a key or pushed off course is corrected next s
 """
 
 from dataclasses import dataclass, field
+import dataclasses
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 import bisect
@@ -47,56 +48,86 @@ from cantabile_core import constants as C
 from cantabile_core import fingering as fingering_lib
 from cantabile_core.targets import command_velocity
 
-# --- Constants of the controller, each with its reason ---------------------------------
-# The plan's version: part of the fingerprint a residual is checked against, with the
-# constants below. Raise it with any change to how targets are planned or solved that the
-# constants do not show (2: a chord's place counts the keys its hand still holds, the
-# slides are commanded through the servo's model, a strike is a calibrated height and drive).
-PLAN_VERSION = 2
-# Geometry and servo figures are measured on the model; the gains and margins among them
-# (boosts, heights, depths, leads, the thumb's tuck) were then chosen by
-# scripts/tune_kinematic.py, a random search scored on all three bundled songs.
+# --- The plan: the controller's settings, each with its reason --------------------------
 
-HOVER_HEIGHT = 0.015  # m above the highest key top: where a resting fingertip waits
-STRIKE_DEPTH = 0.025  # m below the top: where a striking fingertip is aimed
-HOLD_DEPTH = 0.02  # m below the top: a held key's target (the finger servos are too weak to hold it from the top)
-RELEASE_LEAD = 1  # steps before the written release that the finger starts to lift
-NEAR_STEPS = 12  # a finger whose next note is within 0.6 s waits over that key
-# m across the keys: a finger further than this from its key's centre line when its note
-# is due does not strike it (it would sound the neighbour, a wrong note, and the right one
-# late); a white key is 23.5 mm wide.
-STRIKE_ALIGN = 0.0125
-SETTLE_STEPS = 3  # and drops to its strike's height 0.15 s before (lower, it would catch the keys as the hand moves)
-HOLD_REACH = 0.02  # m: a key is let go once the hand's place moves this far from where it was struck (the finger would drag over the keys)
-# m: the slide command may overshoot the planned place by this much to bring the hand
-# there on time (the servo's model gives the command; held keys can stall a hand, and
-# the command must not then fling it when it comes free).
-SLIDE_OVERSHOOT = 0.05
-TRAVEL_STEPS = 4  # a hand leaves a chord at least this many steps (0.2 s) before the next one
-ARRIVE_EARLY = 1  # and arrives this many steps before it
-WHITE_PRESS_X = 0.035  # m, world x on a white key: in front of the black keys (their front is at +0.015)
-THUMB_PRESS_X = 0.06  # m: the thumb sits 9 cm nearer the player than the fingers and reaches the keys' front
-# m: the thumb's tip gets 1 cm below a key top only 4-10 cm from its rest place toward the
-# index finger (sampled joint configurations, forearm_ty 0.04), so it strikes tucked under.
-THUMB_TUCK = 0.04
-BLACK_PRESS_X = 0.015  # m from its centre (-0.03, half-length 0.045): the black key's front half
-IK_ITERATIONS = 2  # per control step, warm-started from the last step's solution
-IK_DAMPING = 1e-3  # lambda^2 in the damped least squares normal equations
-POSTURE_WEIGHT = 0.03  # pull toward a pianist's curled hand, which resolves the 19 - 15 spare coordinates
-# IK weights on (x along the key, y across the keys, z height) per fingertip role: y picks
-# the key; a resting fingertip only has to stay clear of the keys.
-ROLE_WEIGHTS = {
-    "press": np.array([0.5, 1.0, 1.0]),
-    "hover": np.array([0.3, 1.0, 1.0]),
-    "rest": np.array([0.1, 0.3, 1.0]),
+
+@dataclass(frozen=True)
+class Plan:
+    """Every setting of the controller. A residual is trained on one plan and replays on
+    that plan only, so each plan that a shipped residual was trained on is kept in
+    `PLANS`, and a new one (a new behaviour, or new values) gets the next version.
+
+    Geometry and servo figures are measured on the model; the gains and margins among them
+    (boosts, heights, depths, leads, the thumb's tuck) were chosen by
+    scripts/tune_kinematic.py, a random search scored on all three bundled songs.
+    A setting that is None is a behaviour the plan does not have."""
+
+    version: int  # 2: a chord's place counts the keys its hand still holds, the slides are commanded through the servo's model, a strike is a calibrated height and drive
+    hover_height: float = 0.015  # m above the highest key top: where a resting fingertip waits
+    strike_depth: float = 0.025  # m below the top: where a striking fingertip is aimed
+    hold_depth: float = 0.02  # m below the top: a held key's target (the finger servos are too weak to hold it from the top)
+    release_lead: int = 1  # steps before the written release that the finger starts to lift
+    near_steps: int = 12  # a finger whose next note is within 0.6 s waits over that key
+    # m across the keys: a finger further than this from its key's centre line when its note
+    # is due does not strike it (it would sound the neighbour, a wrong note, and the right one
+    # late); a white key is 23.5 mm wide.
+    strike_align: float = 0.0125
+    settle_steps: int = 3  # and drops to its strike's height 0.15 s before (lower, it would catch the keys as the hand moves)
+    hold_reach: float = 0.02  # m: a key is let go once the hand's place moves this far from where it was struck (the finger would drag over the keys)
+    # m: the slide command may overshoot the planned place by this much to bring the hand
+    # there on time (the servo's model gives the command; held keys can stall a hand, and
+    # the command must not then fling it when it comes free).
+    slide_overshoot: float = 0.05
+    travel_steps: int = 4  # a hand leaves a chord at least this many steps (0.2 s) before the next one
+    arrive_early: int = 1  # and arrives this many steps before it
+    white_press_x: float = 0.035  # m, world x on a white key: in front of the black keys (their front is at +0.015)
+    thumb_press_x: float = 0.06  # m: the thumb sits 9 cm nearer the player than the fingers and reaches the keys' front
+    # m: the thumb's tip gets 1 cm below a key top only 4-10 cm from its rest place toward the
+    # index finger (sampled joint configurations, forearm_ty 0.04), so it strikes tucked under.
+    thumb_tuck: float = 0.04
+    black_press_x: float = 0.015  # m from its centre (-0.03, half-length 0.045): the black key's front half
+    ik_iterations: int = 2  # per control step, warm-started from the last step's solution
+    ik_damping: float = 1e-3  # lambda^2 in the damped least squares normal equations
+    posture_weight: float = 0.03  # pull toward a pianist's curled hand, which resolves the 19 - 15 spare coordinates
+    # IK weights on (x along the key, y across the keys, z height) per fingertip role: y picks
+    # the key; a resting fingertip only has to stay clear of the keys.
+    role_weights: Dict[str, Tuple[float, float, float]] = field(default_factory=lambda: {
+        "press": (0.5, 1.0, 1.0),
+        "hover": (0.3, 1.0, 1.0),
+        "rest": (0.1, 0.3, 1.0),
+    })
+    rest_x: float = 0.02  # m: a resting fingertip over the white keys, short of the black keys' front (+0.015)
+    # forearm_ty (m toward the fallboard, travel [0, 0.06]) per chord: the fingers reach the
+    # white keys' front (x 0.035) best near 0, the thumb reaches any white key only from 0.02 on.
+    forearm_ty: float = 0.01  # chords without the thumb
+    forearm_ty_thumb: float = 0.035  # chords with the thumb
+    tracking_boost: float = 1.5  # command q + b (q - q_actual): the servos' effective stiffness times (1 + b), their lag / (1 + b)
+    fixed_weight: float = 10.0  # posture weight that keeps a coordinate where the simulator has it (the slides)
+    # Added in plan 3.
+    # m: a slide command further than this from where the hand is waits (is held to this
+    # far) while a free fingertip of the hand is lower than `slide_clearance` above the black
+    # keys' tops: pushed sideways there, a fingertip jams against a black key's side, and
+    # friction then holds it down and the hand in place.
+    lift_before_slide: Optional[float] = None
+    slide_clearance: Optional[float] = None
+
+    def fingerprint_text(self) -> str:
+        """The settings as the residual fingerprint hashes them: each under its name in
+        capitals (how plan 2 kept them, as module constants), the version as PLAN_VERSION,
+        and none of the behaviours the plan lacks."""
+        values = {("PLAN_VERSION" if name == "version" else name.upper()): value
+                  for name, value in dataclasses.asdict(self).items() if value is not None}
+        return json.dumps(values, sort_keys=True, default=list)
+
+
+PLANS: Dict[int, Plan] = {
+    2: Plan(version=2),
+    # 3: a hand lifts its fingers before it slides, and its slide may be commanded further
+    # ahead (the left hand's leaps in the nocturne are 20-35 cm in 0.3 s).
+    3: Plan(version=3, slide_overshoot=0.3, lift_before_slide=0.015, slide_clearance=-0.005),
 }
-REST_X = 0.02  # m: a resting fingertip over the white keys, short of the black keys' front (+0.015)
-# forearm_ty (m toward the fallboard, travel [0, 0.06]) per chord: the fingers reach the
-# white keys' front (x 0.035) best near 0, the thumb reaches any white key only from 0.02 on.
-FOREARM_TY = 0.01  # chords without the thumb
-FOREARM_TY_THUMB = 0.035  # chords with the thumb
-TRACKING_BOOST = 1.5  # command q + b (q - q_actual): the servos' effective stiffness times (1 + b), their lag / (1 + b)
-FIXED_WEIGHT = 10.0  # posture weight that keeps a coordinate where the simulator has it (the slides)
+PLAN = PLANS[3]  # the pianist that plays when none is named, and that new residuals train on
+
 
 
 # --- Strokes: the score, finger by finger -----------------------------------------------
@@ -187,9 +218,9 @@ class StrikeCalibration:
     measured by `scripts/calibrate_strike.py`, inverted by interpolation.
 
     A strike is (height, drive): the finger waits `height` m above its key's top, and in
-    the written onset's step its joint targets lead the IK solution (aimed STRIKE_DEPTH
+    the written onset's step its joint targets lead the IK solution (aimed `Plan.strike_depth`
     into the key) by `drive` times the finger's tracking error, q_cmd = q + drive
-    (q - q_actual) (the other joints use TRACKING_BOOST). The height sets most of the
+    (q - q_actual) (the other joints use `tracking_boost`). The height sets most of the
     loudness (a finger resting on the key only pushes it down, softly; one falling from
     a few centimetres hits it), the drive the rest. Only strikes that sounded in the
     written onset's step are kept."""
@@ -270,14 +301,25 @@ def calibration_hash(path: Optional[Path] = None) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "uncalibrated"
 
 
-def fingerprint() -> Dict[str, str]:
+def fingerprint(plan: Optional[Plan] = None) -> Dict[str, str]:
     """What defines the pianist a residual trains on: the strike calibration file and the
-    controller's constants (a residual learnt on one is not valid on another)."""
-    constants = {name: value for name, value in globals().items()
-                 if name.isupper() and isinstance(value, (int, float, dict)) and not name.startswith("_")}
-    text = json.dumps({k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in sorted(constants.items())},
-                      sort_keys=True, default=lambda v: v.tolist())
-    return {"calibration": calibration_hash(), "controller": hashlib.sha256(text.encode()).hexdigest()[:16]}
+    controller's plan (a residual learnt on one is not valid on another)."""
+    plan = plan or PLAN
+    return {"calibration": calibration_hash(), "controller": hashlib.sha256(plan.fingerprint_text().encode()).hexdigest()[:16]}
+
+
+def plan_of(saved: Dict[str, str]) -> Plan:
+    """The plan whose fingerprint a residual saved, under today's calibration; a
+    ValueError that names what differs when there is none."""
+    for plan in PLANS.values():
+        if fingerprint(plan) == saved:
+            return plan
+    now = fingerprint()
+    changed = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k)
+                     and not (k == "controller" and any(fingerprint(p)[k] == saved.get(k) for p in PLANS.values())))
+    raise ValueError(f"its kinematic base was built with another {' and '.join(changed)} "
+                     f"(saved {[saved.get(k) for k in changed]}, now {[now.get(k) for k in changed]}; "
+                     f"known plans {sorted(PLANS)})")
 
 
 # --- IK over one hand --------------------------------------------------------------------
@@ -287,9 +329,10 @@ class HandIK:
     """Damped least squares over one hand's actuated coordinates (one per actuator of the
     hand, a coupled tendon counting as one coordinate J1 + J2)."""
 
-    def __init__(self, physics, hand, action_slice: slice):
+    def __init__(self, physics, hand, action_slice: slice, damping: float):
         model = physics.model.ptr
         self.hand = hand
+        self.damping = damping
         self.action_slice = action_slice
         self.site_ids = np.asarray(physics.bind(hand.fingertip_sites).element_id, dtype=np.int64)
         columns: List[List[Tuple[int, float]]] = []  # per coordinate: (dof, weight)
@@ -349,7 +392,7 @@ class HandIK:
         w = weights.reshape(15)
         wj = w[:, None] * jac
         p2 = posture_weights**2
-        h = wj.T @ wj + np.diag(p2 + IK_DAMPING)
+        h = wj.T @ wj + np.diag(p2 + self.damping)
         dq = np.linalg.solve(h, wj.T @ (w * error) + p2 * (posture - q))
         # Stay inside the actuator box.
         return np.clip(q + dq, self.low, self.high) - q
@@ -364,8 +407,10 @@ class KinematicPianist:
     Reads the task's step index, intensity and physics state; the observation itself is
     not needed (the score is the plan)."""
 
-    def __init__(self, env, calibration: Optional[StrikeCalibration] = None, fingering: str = "auto"):
+    def __init__(self, env, calibration: Optional[StrikeCalibration] = None, fingering: str = "auto",
+                 plan: Optional[Plan] = None):
         self.env = env
+        self.plan = plan or PLAN
         self.task = env.task
         self.calibration = calibration or StrikeCalibration.default()
         physics = env.physics
@@ -374,7 +419,7 @@ class KinematicPianist:
         hands = (self.task.right_hand, self.task.left_hand)
         n_right = len(hands[0].actuators)
         slices = (slice(0, n_right), slice(n_right, n_right + len(hands[1].actuators)))
-        self.ik = [HandIK(physics, h, s) for h, s in zip(hands, slices)]
+        self.ik = [HandIK(physics, h, s, self.plan.ik_damping) for h, s in zip(hands, slices)]
         self._key_geometry(physics)
         self._rest(physics)
         targets = self.task.targets
@@ -387,7 +432,7 @@ class KinematicPianist:
             self.strokes = strokes_discovered(targets, self.key_points, self.press_offsets)
         self.fingering_mode = mode
         self._by_finger: List[List[Stroke]] = [[s for s in self.strokes if s.finger == f] for f in range(10)]
-        self._lift_steps = [[s.release - RELEASE_LEAD for s in mine] for mine in self._by_finger]
+        self._lift_steps = [[s.release - self.plan.release_lead for s in mine] for mine in self._by_finger]
         self._strikes: Dict[Tuple[int, int, float], Strike] = {}
         self.forearm_plan = self._plan_forearm(targets.steps)
         """(hand, step, [tx, ty]): where each hand's forearm should be at each step (`_plan_forearm`)"""
@@ -439,7 +484,7 @@ class KinematicPianist:
             centre, size = geom.xpos.copy(), geom.size
             black = size[0] < 0.06
             blacks.append(black)
-            centre[0] = (centre[0] + BLACK_PRESS_X) if black else WHITE_PRESS_X
+            centre[0] = (centre[0] + self.plan.black_press_x) if black else self.plan.white_press_x
             tops.append(centre[2] + size[2])
             centre[2] = centre[2] + size[2]
             points.append(centre)
@@ -452,10 +497,10 @@ class KinematicPianist:
         self.rest_tips = np.concatenate([physics.bind(h.fingertip_sites).xpos for h in
                                          (self.task.right_hand, self.task.left_hand)]).copy()
         # Where on the hand each fingertip presses: at rest, except the thumb, which reaches
-        # the keys only tucked under the palm, THUMB_TUCK toward the index finger.
+        # the keys only tucked under the palm, the plan's `thumb_tuck` toward the index finger.
         self.press_offsets = self.rest_tips.copy()
         for thumb, index in ((0, 1), (5, 6)):
-            self.press_offsets[thumb, 1] += THUMB_TUCK * np.sign(self.rest_tips[index, 1] - self.rest_tips[thumb, 1])
+            self.press_offsets[thumb, 1] += self.plan.thumb_tuck * np.sign(self.rest_tips[index, 1] - self.rest_tips[thumb, 1])
         data = self._data
         data.qpos[:] = physics.data.qpos
         # d(fingertip y)/d(forearm_tx) per hand (+1 or -1: the hands are mirrored).
@@ -474,10 +519,10 @@ class KinematicPianist:
         HandelBot's scripted wrist path). A chord's place is the mean of (key y - the
         finger's place y) over the keys the hand sounds at its onset (the chord's, and those
         it still holds: a hand holding a key cannot slide, its fingertips grip), with ty at
-        FOREARM_TY_THUMB when the thumb plays in it. The hand holds a chord's place while
+        `forearm_ty_thumb` when the thumb plays in it. The hand holds a chord's place while
         any of its keys is held, then glides (a cosine ramp) to the next chord's place,
-        arriving ARRIVE_EARLY steps before it;
-        it leaves no later than TRAVEL_STEPS before the next chord, so a held key is let go
+        arriving `arrive_early` steps before it;
+        it leaves no later than `travel_steps` before the next chord, so a held key is let go
         for a leap rather than the leap arriving late."""
         plan = np.zeros((2, steps, 2))
         for hand in (0, 1):
@@ -487,25 +532,25 @@ class KinematicPianist:
                     chords.setdefault(s.onset, []).append(s)
             times = sorted(chords)
             if not times:
-                plan[hand, :, 0], plan[hand, :, 1] = self.rest_tx[hand], FOREARM_TY
+                plan[hand, :, 0], plan[hand, :, 1] = self.rest_tx[hand], self.plan.forearm_ty
                 continue
             # The keys the hand sounds at each onset: the chord's own and those it still holds.
             sounding, held = {}, []
             for o in times:
-                held = [s for s in held if s.release - RELEASE_LEAD > o] + chords[o]
+                held = [s for s in held if s.release - self.plan.release_lead > o] + chords[o]
                 sounding[o] = held
             places = np.array([[np.mean([self.key_points[s.key, 1] - self.press_offsets[s.finger, 1] for s in sounding[o]]),
-                                FOREARM_TY_THUMB if any(s.finger % 5 == 0 for s in sounding[o]) else FOREARM_TY]
+                                self.plan.forearm_ty_thumb if any(s.finger % 5 == 0 for s in sounding[o]) else self.plan.forearm_ty]
                                for o in times])
-            free = [max(s.release - RELEASE_LEAD for s in chords[o]) for o in times]
+            free = [max(s.release - self.plan.release_lead for s in chords[o]) for o in times]
             path = np.repeat(places[:1], steps, axis=0)
             for i, onset in enumerate(times):
                 path[onset:] = places[i]
                 if i + 1 == len(times):
                     break
                 following = times[i + 1]
-                arrive = max(following - ARRIVE_EARLY, onset + 1)
-                depart = min(max(onset + 1, min(free[i], following - TRAVEL_STEPS)), arrive)
+                arrive = max(following - self.plan.arrive_early, onset + 1)
+                depart = min(max(onset + 1, min(free[i], following - self.plan.travel_steps)), arrive)
                 path[onset:depart] = places[i]
                 span = np.arange(depart, min(arrive, steps))
                 if len(span):
@@ -522,7 +567,7 @@ class KinematicPianist:
         """The slides' command at step t: the command that, held over this step and the
         next, brings the slides to the planned place and speed at the end of step t + 1 (a
         one-command model predictive step on the servo's exact discrete model, which a
-        plain position command lags by 2 / 8.9 s), clipped to within SLIDE_OVERSHOOT of
+        plain position command lags by 2 / 8.9 s), clipped to within `slide_overshoot` of
         that place."""
         plan = self.forearm_plan[hand]
         at = lambda i: plan[min(max(i, 0), len(plan) - 1)]
@@ -537,7 +582,7 @@ class KinematicPianist:
         w = np.array([1.0, C.CONTROL_TIMESTEP])
         error = np.stack([goal, goal_velocity]) - free
         u = ((w * g) @ (w[:, None] * error)) / float((w * g) @ (w * g))
-        return np.clip(u, goal - SLIDE_OVERSHOOT, goal + SLIDE_OVERSHOOT)
+        return np.clip(u, goal - self.plan.slide_overshoot, goal + self.plan.slide_overshoot)
 
     def _slide_prediction(self, position: np.ndarray, velocity: np.ndarray, command: np.ndarray) -> np.ndarray:
         """Where the slides will be at the end of this control step: the slide servo
@@ -550,7 +595,7 @@ class KinematicPianist:
     def fingertip_targets(self, t: int, intensity: float, tips: Optional[np.ndarray] = None):
         """(10, 3) fingertip targets, their roles, and each striking finger's drive (NaN
         for a finger not striking) for the action applied during step t; `tips`, the
-        fingertips' present positions (10, 3), lets a strike be held back (STRIKE_ALIGN)."""
+        fingertips' present positions (10, 3), lets a strike be held back (`strike_align`)."""
         targets, drives = np.zeros((10, 3)), np.full(10, np.nan)
         roles = []
         for finger in range(10):
@@ -567,14 +612,14 @@ class KinematicPianist:
 
     def _out_of_reach(self, stroke: Stroke, t: int) -> bool:
         """Whether the hand has left (or not yet reached) the place it plays `stroke` from."""
-        return abs(self._hand_shift(stroke.finger, t) - self._hand_shift(stroke.finger, stroke.onset)) > HOLD_REACH
+        return abs(self._hand_shift(stroke.finger, t) - self._hand_shift(stroke.finger, stroke.onset)) > self.plan.hold_reach
 
     def press_point(self, finger: int, key: int) -> np.ndarray:
         """Where `finger` presses `key` (world xyz): the key's point, or for a thumb on a
         white key the front of it, where a thumb reaches below the key top."""
         point = self.key_points[key].copy()
         if finger % 5 == 0 and not self.key_is_black[key]:
-            point[0] = THUMB_PRESS_X
+            point[0] = self.plan.thumb_press_x
         return point
 
     def forget_strikes(self) -> None:
@@ -595,7 +640,7 @@ class KinematicPianist:
         return self._strikes[key]
 
     def _finger_target(self, finger: int, t: int, intensity: float, tip: Optional[np.ndarray] = None):
-        current, upcoming, height, drive = None, None, HOVER_HEIGHT, np.nan
+        current, upcoming, height, drive = None, None, self.plan.hover_height, np.nan
         strike = self.next_strike(finger, t, intensity)
         if strike is not None:
             height, drive = strike.height, strike.drive
@@ -606,24 +651,24 @@ class KinematicPianist:
         if current is not None and t > current.onset and self._out_of_reach(current, t):
             current = None  # the hand has moved on to its next chord: let the key go
         if current is not None and t == current.onset and tip is not None:
-            if abs(tip[1] - self.key_points[current.key, 1]) > STRIKE_ALIGN:
+            if abs(tip[1] - self.key_points[current.key, 1]) > self.plan.strike_align:
                 self._held_back.add((finger, current.onset))
         if current is not None and (finger, current.onset) in self._held_back:
             point = self.press_point(finger, current.key)  # wait over the key, silent, until the note is over
-            point[2] += max(height, HOVER_HEIGHT)
+            point[2] += max(height, self.plan.hover_height)
             return point, "hover", np.nan
         if current is not None:
             point = self.press_point(finger, current.key)
-            point[2] -= STRIKE_DEPTH if t <= current.onset else HOLD_DEPTH
+            point[2] -= self.plan.strike_depth if t <= current.onset else self.plan.hold_depth
             return point, "press", drive if t <= current.onset else np.nan
-        if upcoming is not None and upcoming.onset - t <= NEAR_STEPS and not self._out_of_reach(upcoming, t):
+        if upcoming is not None and upcoming.onset - t <= self.plan.near_steps and not self._out_of_reach(upcoming, t):
             point = self.press_point(finger, upcoming.key)
-            point[2] += height if upcoming.onset - t <= SETTLE_STEPS else max(height, HOVER_HEIGHT)
+            point[2] += height if upcoming.onset - t <= self.plan.settle_steps else max(height, self.plan.hover_height)
             return point, "hover", np.nan
         point = self.rest_tips[finger].copy()
         point[1] += self._hand_shift(finger, t)
-        point[0] = REST_X
-        point[2] = self.key_tops.max() + HOVER_HEIGHT
+        point[0] = self.plan.rest_x
+        point[2] = self.key_tops.max() + self.plan.hover_height
         return point, "rest", np.nan
 
     # Acting.
@@ -641,7 +686,7 @@ class KinematicPianist:
         data.qpos[:] = physics.data.qpos
         tips = np.concatenate([physics.data.site_xpos[ik.site_ids] for ik in self.ik])
         targets, roles, drives = self.fingertip_targets(t, intensity, tips)
-        weights = np.array([ROLE_WEIGHTS[r] for r in roles])
+        weights = np.array([self.plan.role_weights[r] for r in roles], dtype=np.float64)
         action = np.zeros(self.env.action_dim, dtype=np.float64)
         postures, commands = [], []
         for hand, ik in enumerate(self.ik):
@@ -652,15 +697,21 @@ class KinematicPianist:
             slides = [ik.forearm_tx, ik.forearm_ty]
             velocity = physics.data.qvel[self._slide_dofs[hand]]
             command = self._slide_command(hand, t, actual[slides], velocity)
+            lift = self.plan.lift_before_slide
+            if lift is not None:
+                free = [tips[5 * hand + f, 2] for f in range(5) if roles[5 * hand + f] != "press"]
+                if free and min(free) < self.key_tops.max() + self.plan.slide_clearance:
+                    here = actual[ik.forearm_tx]  # lift first, then slide (`lift_before_slide`)
+                    command[0] = here + np.clip(command[0] - here, -lift, lift)
             commands.append(command)
             q[slides] = self._slide_prediction(actual[slides], velocity, command)
             ik.set(data.qpos, q)
             posture = self._nominal[hand].copy()
             posture[[ik.forearm_tx, ik.forearm_ty]] = q[[ik.forearm_tx, ik.forearm_ty]]
-            pw = np.full(ik.n, POSTURE_WEIGHT)
-            pw[[ik.forearm_tx, ik.forearm_ty]] = FIXED_WEIGHT
+            pw = np.full(ik.n, self.plan.posture_weight)
+            pw[[ik.forearm_tx, ik.forearm_ty]] = self.plan.fixed_weight
             postures.append((posture, pw))
-        for _ in range(IK_ITERATIONS):
+        for _ in range(self.plan.ik_iterations):
             mujoco.mj_kinematics(self.model, data)
             mujoco.mj_comPos(self.model, data)
             for hand, ik in enumerate(self.ik):
@@ -670,7 +721,7 @@ class KinematicPianist:
         for hand, ik in enumerate(self.ik):
             q = ik.coordinates(data.qpos)
             self._solution[hand] = q.copy()
-            boost = np.full(ik.n, TRACKING_BOOST)
+            boost = np.full(ik.n, self.plan.tracking_boost)
             for finger in range(5):
                 drive = drives[5 * hand + finger]
                 if not np.isnan(drive):  # striking: the calibrated boost sets how fast it goes down

@@ -28,12 +28,18 @@ def random_policy(env: CantabileEnv, seed: int = 0) -> Policy:
     return lambda observation: rng.uniform(env.action_low, env.action_high).astype(np.float32)
 
 
-def kinematic_policy(env: CantabileEnv, seed: int = 0) -> Policy:
-    """The score-driven pianist (`kinematic.py`): IK toward fingertip targets planned from the score."""
-    return kinematic.KinematicPianist(env)
+def kinematic_policy(env: CantabileEnv, seed: int = 0, plan: Optional[int] = None) -> Policy:
+    """The score-driven pianist (`kinematic.py`): IK toward fingertip targets planned from
+    the score, at the current plan or an earlier one (the base a shipped residual learnt on)."""
+    return kinematic.KinematicPianist(env, plan=kinematic.PLANS[plan] if plan is not None else None)
 
 
-UNTRAINED_POLICIES = {"zero": lambda env, seed: zero_policy(env), "random": random_policy, "kinematic": kinematic_policy}
+def _earlier_plan(version: int) -> Callable[[CantabileEnv, int], Policy]:
+    return lambda env, seed: kinematic_policy(env, seed, version)
+
+
+UNTRAINED_POLICIES = {"zero": lambda env, seed: zero_policy(env), "random": random_policy, "kinematic": kinematic_policy,
+                      **{f"kinematic_plan{v}": _earlier_plan(v) for v in kinematic.PLANS if v != kinematic.PLAN.version}}
 
 
 def untrained_policy(name: str, env: CantabileEnv, seed: int = 0) -> Policy:

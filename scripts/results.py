@@ -12,7 +12,7 @@ import platform
 import sys
 from pathlib import Path
 
-from cantabile_core import checkpoints, evaluation, metrics, protocols, songs
+from cantabile_core import checkpoints, evaluation, kinematic, metrics, protocols, songs
 from cantabile_core import constants as C
 from cantabile_core.files import atomic_write_bytes
 
@@ -45,6 +45,19 @@ def kinematic_rows(song, baseline):
     return rows
 
 
+def residual_base_rows(song, configs, baseline_rows):
+    """A shipped residual trained on an earlier plan of the kinematic pianist is compared
+    with that plan (`kinematic_plan<N>`), the base it refines, not with today's."""
+    plans = sorted({checkpoints.kinematic_plan(c["residual"]["base"]).version for c in configs
+                    if evaluation.method_label(c) == "residual_kinematic"} - {kinematic.PLAN.version})
+    rows = [evaluation.evaluate_untrained(song, f"kinematic_plan{v}", "labels" if song.has_fingering else "ot",
+                                          taus=C.TAU_TABLE) for v in plans]
+    for row, v in zip(rows, plans):
+        row.update(trained_on=f"no training (plan {v}, the shipped residual's base)", budget_steps=0, protocol=None,
+                   device=None, base_steps=None)
+    return rows
+
+
 def collect():
     data = {"songs": {}, "machine": platform.machine(), "python": platform.python_version()}
     checkpointed = shipped()
@@ -66,6 +79,7 @@ def collect():
         for sweep in sweeps:
             sweep["checkpoint"] = str(Path(sweep["checkpoint"]).relative_to(ROOT))
         rows += kinematic_rows(song, next((r for r in rows if r["method"] == "robopianist"), None))
+        rows += residual_base_rows(song, configs, rows)
         if song_name in KINEMATIC_SWEEP_SONGS:
             sweeps.append(evaluation.intensity_sweep(song, "kinematic"))
         data["songs"][song_name] = {"rows": rows, "sweeps": sweeps, "fingering": fingering_comparison(dirs, rows)}
@@ -228,8 +242,9 @@ SHORTFALL = Path(__file__).with_name("results_notes.md").read_text().strip() if 
 
 def residual_on_kinematic_note(rows) -> str:
     """The residual on the kinematic base against the base it refines, whichever way it goes."""
-    kin = next((r for r in rows if r["method"] == "kinematic"), None)
     res = next((r for r in rows if r["method"] == "residual_kinematic"), None)
+    kin = next((r for r in rows if r["method"].startswith("kinematic_plan")), None) or \
+        next((r for r in rows if r["method"] == "kinematic"), None)
     if not (kin and res):
         return ""
     parts = []
@@ -241,6 +256,7 @@ def residual_on_kinematic_note(rows) -> str:
         parts.append(f"{name} {_f(a, digits)} -> {_f(b, digits)} ({b - a:+.{digits}f})")
     held = all(res[k] is not None and kin[k] is not None and res[k] >= kin[k] for k in ("note_f1", "velocity_f1"))
     return (f"The residual on the kinematic base (`residual_kinematic`, {res['train_steps']:,} steps) against that base "
+            f"(`{kin['method']}`) "
             f"at c = 1: " + ", ".join(parts) + ". Its Note F1 and Velocity F1 are "
             + ("each at least the base's." if held else "not both at least the base's."))
 
@@ -280,6 +296,29 @@ def main() -> None:
         data = collect()
     atomic_write_bytes(ROOT / "RESULTS.md", render(data).encode())
     print(f"wrote {ROOT / 'RESULTS.md'}")
+    for song, scores in note_f1_scores(data).items():
+        path = ROOT / "checkpoints" / song / NOTE_F1_FILE
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(path, (json.dumps(scores, indent=2, sort_keys=True) + "\n").encode())
+        print(f"wrote {path}")
+
+
+NOTE_F1_FILE = "note_f1.json"  # what the studio picks its default policy by (`Library.default_policy`)
+
+
+def note_f1_scores(data) -> dict:
+    """Per song, Note F1 at c = 1 of the kinematic pianist (labels where the song has them)
+    and of every shipped checkpoint, by the name the studio lists it under."""
+    out = {}
+    for song, block in data["songs"].items():
+        scores = {}
+        for row in block["rows"]:
+            if row.get("checkpoint"):
+                scores[f"shipped:{Path(row['checkpoint']).name}"] = row["note_f1"]
+            elif row["method"] in ("kinematic", "kinematic_ot") and "kinematic" not in scores:
+                scores["kinematic"] = row["note_f1"]
+        out[song] = scores
+    return out
 
 
 if __name__ == "__main__":

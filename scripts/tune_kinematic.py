@@ -1,16 +1,18 @@
 """Random search over the kinematic pianist's gains and margins, scored on the bundled songs.
 
-Each trial sets some of `cantabile_core.kinematic`'s constants, plays every bundled song
+Each trial changes some settings of the current plan (`cantabile_core.kinematic.PLAN`), plays every bundled song
 once (no training, seed 0) and scores mean(Note F1 + 0.5 Onset F1) over the songs. Most
-trials perturb one to three constants of the best trial so far, the rest perturb the
-current defaults. One JSON line per trial goes to --out; the best is printed at the end.
-The defaults in kinematic.py were chosen this way (then `scripts/calibrate_strike.py`
-was run on them, since the strike calibration depends on them).
+trials perturb one to three settings of the best trial so far, the rest perturb the
+current plan. One JSON line per trial goes to --out; the best is printed at the end.
+Plan 2's gains and margins were chosen this way (then `scripts/calibrate_strike.py`
+was run on them, since the strike calibration depends on them). A plan chosen this way
+is added to `kinematic.PLANS` under the next version, never written over a kept one.
 
     python scripts/tune_kinematic.py --trials 40 --seed 0 --out tune.jsonl
 """
 
 import argparse
+import dataclasses
 import json
 import random
 import sys
@@ -22,31 +24,31 @@ import numpy as np
 from cantabile_core import kinematic, rollout, songs
 
 SPACE = {
-    "SLIDE_OVERSHOOT": [0.02, 0.05, 0.1],
-    "TRAVEL_STEPS": [4, 6, 8, 10],
-    "ARRIVE_EARLY": [0, 1, 2],
-    "FOREARM_TY": [0.0, 0.01, 0.02, 0.03],
-    "FOREARM_TY_THUMB": [0.02, 0.03, 0.035, 0.045],
-    "THUMB_PRESS_X": [0.05, 0.06, 0.07],
-    "THUMB_TUCK": [0.03, 0.04, 0.055],
-    "TRACKING_BOOST": [1.0, 1.5, 2.0, 2.5],
-    "HOVER_HEIGHT": [0.01, 0.015, 0.02, 0.025],
-    "STRIKE_DEPTH": [0.015, 0.025, 0.035],
-    "HOLD_DEPTH": [0.01, 0.02, 0.03],
-    "RELEASE_LEAD": [0, 1],
-    "HOLD_REACH": [0.02, 0.03, 0.05],
-    "WHITE_PRESS_X": [0.02, 0.035, 0.045],
-    "NEAR_STEPS": [4, 12],
-    "POSTURE_WEIGHT": [0.01, 0.03, 0.1],
-    "IK_ITERATIONS": [2, 3, 5],
+    "slide_overshoot": [0.02, 0.05, 0.1],
+    "travel_steps": [4, 6, 8, 10],
+    "arrive_early": [0, 1, 2],
+    "forearm_ty": [0.0, 0.01, 0.02, 0.03],
+    "forearm_ty_thumb": [0.02, 0.03, 0.035, 0.045],
+    "thumb_press_x": [0.05, 0.06, 0.07],
+    "thumb_tuck": [0.03, 0.04, 0.055],
+    "tracking_boost": [1.0, 1.5, 2.0, 2.5],
+    "hover_height": [0.01, 0.015, 0.02, 0.025],
+    "strike_depth": [0.015, 0.025, 0.035],
+    "hold_depth": [0.01, 0.02, 0.03],
+    "release_lead": [0, 1],
+    "hold_reach": [0.02, 0.03, 0.05],
+    "white_press_x": [0.02, 0.035, 0.045],
+    "near_steps": [4, 12],
+    "posture_weight": [0.01, 0.03, 0.1],
+    "ik_iterations": [2, 3, 5],
 }
 
 
-def score(envs) -> dict:
+def score(envs, plan: kinematic.Plan) -> dict:
     out = {}
     for name, env in envs.items():
         env.reset()
-        m = rollout.rollout(env, kinematic.KinematicPianist(env)).metrics(with_audio=False)
+        m = rollout.rollout(env, kinematic.KinematicPianist(env, plan=plan)).metrics(with_audio=False)
         out[name] = {"note_f1": m["note_f1"], "onset_f1": m["onset_f1"], "velocity_f1": m["velocity_f1"]}
     return out
 
@@ -58,7 +60,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     rng = random.Random(args.seed)
-    defaults = {name: getattr(kinematic, name) for name in SPACE}
+    defaults = {name: getattr(kinematic.PLAN, name) for name in SPACE}
     envs = {name: rollout.build_policy("zero", songs.load(name))[0] for name in songs.BUNDLED}
     best = None
     for trial in range(args.trials):
@@ -68,10 +70,8 @@ def main(argv=None) -> int:
                 config = dict(best[1])
             for name in rng.sample(list(SPACE), rng.choice([1, 2, 3])):
                 config[name] = rng.choice(SPACE[name])
-        for name, value in config.items():
-            setattr(kinematic, name, value)
         started = time.time()
-        scores = score(envs)
+        scores = score(envs, dataclasses.replace(kinematic.PLAN, **config))
         total = float(np.mean([s["note_f1"] + 0.5 * s["onset_f1"] for s in scores.values()]))
         if best is None or total > best[0]:
             best = (total, config)

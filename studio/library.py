@@ -5,6 +5,7 @@ path from a request reaches the filesystem. Uploaded files are stored under the
 studio's data directory with names the studio chooses.
 """
 
+import json
 import multiprocessing
 import os
 import re
@@ -297,15 +298,28 @@ class Library:
         raise UnknownName(f"unknown policy {policy_id!r} for {song_name}; valid: {valid}")
 
     def default_policy(self, song_name: str) -> PolicyEntry:
-        """A checkpoint given on the command line; else the shipped residual on the
-        kinematic base where one ships; else the kinematic pianist, which plays every song
-        better than the policies trained from scratch that ship (RESULTS.md)."""
+        """A checkpoint given on the command line; else, of the kinematic pianist and the
+        shipped policies, the one with the highest Note F1 on the song (at c = 1, as
+        `scripts/results.py` measured it into the song's note_f1.json); else the kinematic
+        pianist, which plays every song, uploads included, from the first second."""
         entries = self._policies(song_name)
-        for preferred in ("cli", "shipped:residual_kinematic"):
-            for e in entries:
-                if e.id == preferred:
-                    return e
-        return KINEMATIC
+        for e in entries:
+            if e.id == "cli":
+                return e
+        scores = self.note_f1(song_name)
+        ranked = sorted((e for e in entries if e.id in scores), key=lambda e: scores[e.id], reverse=True)
+        return ranked[0] if ranked else KINEMATIC
+
+    def note_f1(self, song_name: str) -> Dict[str, float]:
+        """The measured Note F1 per policy id for a song with shipped results ({} if none)."""
+        path = self.shipped_dir / song_name / NOTE_F1_FILE
+        if not path.is_file():
+            return {}
+        try:
+            scores = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            return {}
+        return {k: float(v) for k, v in scores.items() if isinstance(v, (int, float))}
 
     def as_dicts(self, song_name: str) -> List[Dict]:
         return [e.to_dict() | {"path": None} for e in self.policies(song_name)]

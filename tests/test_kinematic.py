@@ -1,6 +1,7 @@
 """The score-driven pianist (kinematic.py) in the real MuJoCo simulation."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -204,3 +205,37 @@ def test_a_residual_on_the_kinematic_base_trains_and_refuses_a_changed_calibrati
     with pytest.raises(train.TrainError, match="calibration"):
         train.train(train.TrainConfig(song="twinkle", method="residual", base="kinematic", out=out, steps=600,
                                       concurrent=False, progress=False, compile="off"))
+
+
+# The fingerprint the shipped residuals recorded when they were trained (sessions 12 and 13).
+PLAN_2_FINGERPRINT = {"calibration": "735946ab9fed5eb5", "controller": "45694a0935ec86b1"}
+
+
+def test_an_earlier_plan_keeps_the_fingerprint_its_residuals_recorded():
+    assert kinematic.fingerprint(kinematic.PLANS[2]) == PLAN_2_FINGERPRINT
+    assert kinematic.plan_of(PLAN_2_FINGERPRINT) is kinematic.PLANS[2]
+    fingerprints = [kinematic.fingerprint(plan)["controller"] for plan in kinematic.PLANS.values()]
+    assert len(set(fingerprints)) == len(fingerprints)  # every plan its own
+    assert kinematic.PLAN is kinematic.PLANS[max(kinematic.PLANS)]
+
+
+def test_a_shipped_residual_replays_on_the_plan_it_learnt_on_and_an_unknown_plan_is_refused():
+    from cantabile_core import checkpoints
+
+    ckpt = checkpoints.load_checkpoint(Path(__file__).resolve().parents[1] / "checkpoints" / "nocturne" / "residual_kinematic")
+    base = ckpt.config["residual"]["base"]
+    env = CantabileEnv(songs.load("nocturne"), checkpoints.task_config(ckpt.config, 1.0))
+    policy = checkpoints.load_policy(ckpt, env)
+    assert policy.base.plan is checkpoints.kinematic_plan(base)
+    assert policy.base.plan.version == 2 != kinematic.PLAN.version
+    unknown = dict(base, kinematic=dict(base["kinematic"], controller="0" * 16))
+    with pytest.raises(checkpoints.CheckpointError, match="controller"):
+        checkpoints.kinematic_base(env, unknown)
+
+
+def test_the_earlier_plan_plays_as_its_own_policy():
+    song = tiny_song([(60, 0.0, 0.5, 64, 1)])
+    env, policy = rollout.build_policy("kinematic_plan2", song)
+    assert policy.plan is kinematic.PLANS[2]
+    env, policy = rollout.build_policy("kinematic", song)
+    assert policy.plan is kinematic.PLAN

@@ -483,8 +483,14 @@ def test_a_long_songs_roll_is_sent_a_window_at_a_time(tmp_path):
         studio.close()
 
 
-def test_the_default_policy_is_the_shipped_residual_on_the_kinematic_base_where_one_ships(tmp_path):
+def test_the_default_policy_is_the_one_with_the_highest_measured_note_f1(tmp_path):
     library = Library(tmp_path, None)
-    for song in ("nocturne", "clair_de_lune"):  # RESULTS.md: each above its base in Note F1 and Velocity F1
-        assert library.default_policy(song).id == "shipped:residual_kinematic", song
-    assert library.default_policy("twinkle").id == "kinematic"  # none ships for it
+    for song in ("nocturne", "clair_de_lune"):  # scripts/results.py measured these into note_f1.json
+        scores = library.note_f1(song)
+        assert {"kinematic", "shipped:residual_kinematic"} <= set(scores), song
+        assert library.default_policy(song).id == max(scores, key=scores.get), song
+    assert library.default_policy("twinkle").id == "kinematic"  # nothing ships for it
+    shipped = tmp_path / "shipped" / "nocturne"
+    shipped.mkdir(parents=True)
+    (shipped / "note_f1.json").write_text("not json")
+    assert Library(tmp_path, None, shipped_dir=tmp_path / "shipped").default_policy("nocturne").id == "kinematic"

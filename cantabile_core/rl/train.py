@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from cantabile_core import checkpoints, residual, rollout
+from cantabile_core import checkpoints, kinematic, residual, rollout
 from cantabile_core.env import CantabileEnv
 from cantabile_core.files import atomic_write_bytes
 from cantabile_core.protocols import BASE_FRACTION
@@ -219,9 +219,12 @@ class Trainer:
         if self.config.kinematic_base and checkpoints.is_checkpoint(self.out):
             saved_base = checkpoints.load_checkpoint(self.out).config["residual"]["base"]
             try:
-                checkpoints.check_kinematic_base(saved_base)
+                plan = checkpoints.kinematic_plan(saved_base)
             except checkpoints.CheckpointError as error:
                 raise TrainError(f"{self.out}: cannot resume: {error}") from None
+            if plan != kinematic.PLAN:
+                raise TrainError(f"{self.out}: cannot resume: it trains on the kinematic pianist's plan {plan.version}, "
+                                 f"and new training uses plan {kinematic.PLAN.version}; use another --out")
         tensors = load_file(str(state_dir / "learner.safetensors"))
         if learner_state.is_legacy_state(tensors):
             # Saved before the layout-free format, in the layout it trained in (the sparse
