@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from cantabile_core import kinematic, rollout, songs
+from cantabile_core import rollout, songs
 
 
 def cpu_model() -> str:

@@ -31,6 +31,10 @@ FORMAT_VERSION = 1
 CONFIG = "config.json"
 WEIGHTS = "policy.safetensors"
 METRICS = "metrics.jsonl"
+# Beside a song's shipped checkpoints: Note F1 at c = 1 of each, and of the kinematic
+# pianist, by the studio's policy id (scripts/results.py writes it; the studio's default
+# policy is its highest).
+NOTE_F1_FILE = "note_f1.json"
 
 
 class CheckpointError(ValueError):

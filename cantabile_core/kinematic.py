@@ -3,7 +3,7 @@
 A base policy that needs no training. At every 50 ms control step it
 
 1. **plans** where each of the ten fingertips should be, from the score and its
-   fingering (`plan_strokes`):
+   fingering (`strokes_from_labels`, `strokes_discovered`):
    * a finger whose next note is near waits above that key, at the height its strike
      falls from;
    * at the written onset it is driven through the key, with a strike (that height,
@@ -11,12 +11,13 @@ A base policy that needs no training. At every 50 ms control step it
      g_cmd = clip(round(c g), 1, 127) (`StrikeCalibration`);
    * a finger not over its key when the note is due holds the strike back (it would
      sound the neighbouring key instead);
-   * a finger holding a key keeps it at `HOLD_DEPTH` until the written release;
+   * a finger holding a key keeps it at `Plan.hold_depth` until the written release;
    * every other fingertip rests above the keys under its place on the hand;
    * each hand's slide along the keyboard (`forearm_tx`) follows the mean of its
      upcoming keys less each finger's offset on the hand (HandelBot's scripted wrist
      path), smoothed over the look-ahead; its command comes from the slide servo's
-     model, so that the hand is there on time;
+     model, so that the hand is there on time, and it lifts its fingers clear of the
+     black keys before a slide;
    * the sustain pedal follows the score;
 2. **solves** damped least squares IK from the current simulated state toward those
    targets, over each hand's own 19 actuated coordinates (`HandIK`):
@@ -30,6 +31,9 @@ A base policy that needs no training. At every 50 ms control step it
 
 The solver is closed loop: every step starts from the physics state the simulator
 reached, so a finger held back by a key or pushed off course is corrected next step.
+
+Every setting is a field of one `Plan`; `PLANS` keeps each plan a shipped residual was
+trained on, and `PLAN` is the one that plays when none is named.
 """
 
 from dataclasses import dataclass, field
@@ -106,8 +110,8 @@ class Plan:
     # Added in plan 3.
     # m: a slide command further than this from where the hand is waits (is held to this
     # far) while a free fingertip of the hand is lower than `slide_clearance` above the black
-    # keys' tops: pushed sideways there, a fingertip jams against a black key's side, and
-    # friction then holds it down and the hand in place.
+    # keys' tops (negative: below them): pushed sideways there, a fingertip jams against a
+    # black key's side, and friction then holds it down and the hand in place.
     lift_before_slide: Optional[float] = None
     slide_clearance: Optional[float] = None
 
@@ -126,8 +130,7 @@ PLANS: Dict[int, Plan] = {
     # ahead (the left hand's leaps in the nocturne are 20-35 cm in 0.3 s).
     3: Plan(version=3, slide_overshoot=0.3, lift_before_slide=0.015, slide_clearance=-0.005),
 }
-PLAN = PLANS[3]  # the pianist that plays when none is named, and that new residuals train on
-
+PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
 
 # --- Strokes: the score, finger by finger -----------------------------------------------

@@ -297,13 +297,10 @@ def main() -> None:
     atomic_write_bytes(ROOT / "RESULTS.md", render(data).encode())
     print(f"wrote {ROOT / 'RESULTS.md'}")
     for song, scores in note_f1_scores(data).items():
-        path = ROOT / "checkpoints" / song / NOTE_F1_FILE
+        path = ROOT / "checkpoints" / song / checkpoints.NOTE_F1_FILE
         path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(path, (json.dumps(scores, indent=2, sort_keys=True) + "\n").encode())
         print(f"wrote {path}")
-
-
-NOTE_F1_FILE = "note_f1.json"  # what the studio picks its default policy by (`Library.default_policy`)
 
 
 def note_f1_scores(data) -> dict:

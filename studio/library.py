@@ -312,7 +312,7 @@ class Library:
 
     def note_f1(self, song_name: str) -> Dict[str, float]:
         """The measured Note F1 per policy id for a song with shipped results ({} if none)."""
-        path = self.shipped_dir / song_name / NOTE_F1_FILE
+        path = self.shipped_dir / song_name / checkpoints.NOTE_F1_FILE
         if not path.is_file():
             return {}
         try:

@@ -191,10 +191,17 @@ def test_a_residual_on_the_kinematic_base_trains_and_refuses_a_changed_calibrati
     ckpt = checkpoints.load_checkpoint(out)
     base = ckpt.config["residual"]["base"]
     assert base["method"] == "kinematic" and base["kinematic"] == kinematic.fingerprint()
+    assert base["plan"] == kinematic.PLAN.version
     assert evaluation.method_label(ckpt.config) == "residual_kinematic"
     assert not any(name.startswith("base.") for name in ckpt.tensors)  # rebuilt from the song, not stored
     result, _ = evaluation.checkpoint_rollout(songs.load("twinkle"), ckpt)
     assert result.steps == 158
+    trained_on = kinematic.PLAN.version
+    with monkeypatch.context() as m:  # a run on one plan is not resumed on another
+        m.setattr(kinematic, "PLAN", kinematic.PLANS[2])
+        with pytest.raises(train.TrainError, match=f"plan {trained_on}"):
+            train.train(train.TrainConfig(song="twinkle", method="residual", base="kinematic", out=out, steps=600,
+                                          concurrent=False, progress=False, compile="off"))
     changed = tmp_path / "calibration.json"
     data = json.loads(kinematic.CALIBRATION_PATH.read_text())
     data["measurements"][0]["velocity"] += 1  # one strike measured one step louder
@@ -239,3 +246,9 @@ def test_the_earlier_plan_plays_as_its_own_policy():
     assert policy.plan is kinematic.PLANS[2]
     env, policy = rollout.build_policy("kinematic", song)
     assert policy.plan is kinematic.PLAN
+
+
+def test_the_command_line_offers_every_policy_that_needs_no_training():
+    from cantabile_core.cli import score
+
+    assert score.UNTRAINED_POLICY_NAMES == tuple(rollout.UNTRAINED_POLICIES)

@@ -9,6 +9,9 @@ from cantabile_core import constants as C
 from cantabile_core import metrics
 from cantabile_core.cli.args import UsageError, info_table, load_song, positive_number, print_metrics
 
+# rollout.UNTRAINED_POLICIES' names, without importing the simulator for --help (a test checks they agree)
+UNTRAINED_POLICY_NAMES = ("zero", "random", "kinematic", "kinematic_plan2")
+
 
 def cmd_songs(args) -> int:
     from cantabile_core import songs  # robopianist: 2 s
@@ -112,9 +115,10 @@ def add_commands(sub) -> None:
 
     p = sub.add_parser("rollout", help="play one deterministic episode and write MIDI, WAV and metrics")
     p.add_argument("--song", required=True, help="song name (see `cantabile songs`), or a .mid, .musicxml or .mxl path")
-    p.add_argument("--policy", choices=("zero", "random", "kinematic"), default="zero",
-                   help="a policy that needs no training, without --checkpoint: zero, random, or kinematic "
-                        "(the score-driven IK pianist)")
+    p.add_argument("--policy", choices=UNTRAINED_POLICY_NAMES, default="zero",
+                   help="a policy that needs no training, without --checkpoint: zero, random, kinematic "
+                        "(the score-driven IK pianist), or kinematic_planN (an earlier plan of it, the base "
+                        "a shipped residual learnt on)")
     p.add_argument("--checkpoint", type=Path, default=None,
                    help="a trained checkpoint directory: its deterministic policy, in the task it trained in")
     p.add_argument("--intensity", type=positive_number, default=C.INTENSITY_DEFAULT)
