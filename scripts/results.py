@@ -263,21 +263,25 @@ def residual_on_kinematic_note(rows) -> str:
 
 def default_policy_note(data) -> str:
     """Which approach the studio defaults to, and the numbers behind it."""
-    pairs = []
+    pairs, defaults = [], []
     for song, block in data["songs"].items():
         kin = next((r for r in block["rows"] if r["method"] == "kinematic"), None)
         trained = [r for r in block["rows"] if r.get("checkpoint") and not r["method"].startswith("residual_kinematic")]
         if kin and trained:
             best = max(trained, key=lambda r: r["note_f1"])
             pairs.append(f"{song} {_f(kin['note_f1'])} against {_f(best['note_f1'])} ({best['method']})")
-    with_residual = sorted(song for song, block in data["songs"].items()
-                           if any(r["method"] == "residual_kinematic" for r in block["rows"]))
+    for song, scores in note_f1_scores(data).items():
+        if scores:
+            pick = max(scores, key=scores.get)
+            name = "the kinematic pianist" if pick == "kinematic" else f"`{pick.split(':', 1)[1]}`"
+            defaults.append(f"{song} {name} ({_f(scores[pick])})")
     return (
-        "The studio (`studio.library.Library.default_policy`) plays a residual on the kinematic base where one "
-        "ships for the song (`residual_kinematic`: " + (", ".join(with_residual) if with_residual else "none yet")
-        + "), else the kinematic pianist: it plays every song, uploads "
-        "included, from the first second and with no checkpoint. Note F1 of the kinematic pianist against the "
-        "best shipped policy trained from scratch: " + ("; ".join(pairs) if pairs else "no song has both") + "."
+        "The studio (`studio.library.Library.default_policy`) plays, of the kinematic pianist and the policies "
+        "shipped for the song, the one with the highest Note F1 here (`checkpoints/<song>/note_f1.json`, "
+        "written with this file): " + "; ".join(defaults) + ". The kinematic pianist plays every song, uploads "
+        "included, from the first second and with no checkpoint, and is the default where nothing ships. "
+        "Note F1 of the kinematic pianist against the best shipped policy trained from scratch: "
+        + ("; ".join(pairs) if pairs else "no song has both") + "."
     )
 
 

@@ -83,3 +83,10 @@ def test_fingering_curve_reproduces_from_the_shipped_metrics_log():
             # issue 5: the discovered-fingering reward rises over training (its own logged term)
             first, last = curve[0]["mean_per_step"], curve[-1]["mean_per_step"]
             assert last > first + 0.1, f"OT fingering reward per step {first:.3f} -> {last:.3f}"
+
+
+def test_the_studio_defaults_come_from_the_embedded_numbers():
+    """checkpoints/<song>/note_f1.json, which the studio picks its default policy by, is
+    what the script derives from RESULTS.md's numbers."""
+    for song, scores in results_script().note_f1_scores(embedded()).items():
+        assert json.loads((ROOT / "checkpoints" / song / checkpoints.NOTE_F1_FILE).read_text()) == scores, song
