@@ -252,3 +252,33 @@ def test_the_command_line_offers_every_policy_that_needs_no_training():
     from cantabile_core.cli import score
 
     assert score.UNTRAINED_POLICY_NAMES == tuple(rollout.UNTRAINED_POLICIES)
+
+
+def test_a_hand_lifts_its_fingers_before_it_slides():
+    """Plan 3: a slide command far from where the hand is waits until the hand's free
+    fingertips clear the black keys; the leap still lands."""
+    # The right index on C4 (key 39), then two octaves up (key 63) 0.5 s after its release.
+    song = tiny_song([(36, 0.0, 0.2, 50, 9), (60, 0.5, 1.0, 64, 1), (84, 1.5, 1.9, 64, 1)])
+    env = CantabileEnv(song, TaskConfig())
+    observation = env.reset()
+    pianist = kinematic.KinematicPianist(env)
+    plan, ik = pianist.plan, pianist.ik[0]
+    held_back = 0
+    while True:
+        qpos = env.physics.data.qpos.copy()
+        tips = env.physics.bind(env.task.right_hand.fingertip_sites).xpos.copy()
+        t = env.task.step_index
+        action = pianist(observation)
+        _, roles, _ = pianist.fingertip_targets(t, env.task.intensity)
+        free = [tips[f, 2] for f in range(5) if roles[f] != "press"]
+        here = ik.coordinates(qpos)[ik.forearm_tx]
+        command = action[ik.action_slice][ik.forearm_tx]
+        if free and min(free) < pianist.key_tops.max() + plan.slide_clearance:
+            assert abs(command - here) <= plan.lift_before_slide + 1e-6, t
+            held_back += abs(pianist.forearm_plan[0, min(t + 2, len(pianist.forearm_plan) - 1), 0] - here) > plan.lift_before_slide
+        result = env.step(action)
+        observation = result.observation
+        if result.truncated or result.terminated:
+            break
+    assert held_back > 0  # the rule acted on this leap
+    assert (30, 63) in [(step, key) for step, key, _, _ in env.task.performance.onsets]
