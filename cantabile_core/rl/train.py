@@ -171,7 +171,8 @@ class Trainer:
                 "base": {
                     "path": str(cfg.base), "method": self.base_config["method"],
                     "steps": self.base_config["steps"], "song": self.base_config["song"],
-                    **({"kinematic": self.base_config["kinematic"]} if cfg.kinematic_base else {}),
+                    **({"plan": self.base_config["plan"], "kinematic": self.base_config["kinematic"]}
+                       if cfg.kinematic_base else {}),
                 },
             }
         return config
