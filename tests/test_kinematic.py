@@ -229,12 +229,15 @@ def test_an_earlier_plan_keeps_the_fingerprint_its_residuals_recorded():
 def test_a_shipped_residual_replays_on_the_plan_it_learnt_on_and_an_unknown_plan_is_refused():
     from cantabile_core import checkpoints
 
-    ckpt = checkpoints.load_checkpoint(Path(__file__).resolve().parents[1] / "checkpoints" / "nocturne" / "residual_kinematic")
-    base = ckpt.config["residual"]["base"]
-    env = CantabileEnv(songs.load("nocturne"), checkpoints.task_config(ckpt.config, 1.0))
-    policy = checkpoints.load_policy(ckpt, env)
-    assert policy.base.plan is checkpoints.kinematic_plan(base)
-    assert policy.base.plan.version == 2 != kinematic.PLAN.version
+    plans = {}
+    for song in ("nocturne", "clair_de_lune"):
+        ckpt = checkpoints.load_checkpoint(Path(__file__).resolve().parents[1] / "checkpoints" / song / "residual_kinematic")
+        base = ckpt.config["residual"]["base"]
+        env = CantabileEnv(songs.load(song), checkpoints.task_config(ckpt.config, 1.0))
+        policy = checkpoints.load_policy(ckpt, env)
+        assert policy.base.plan is checkpoints.kinematic_plan(base)
+        plans[song] = policy.base.plan.version
+    assert plans == {"nocturne": kinematic.PLAN.version, "clair_de_lune": 2}  # Clair de Lune's learnt on plan 2
     unknown = dict(base, kinematic=dict(base["kinematic"], controller="0" * 16))
     with pytest.raises(checkpoints.CheckpointError, match="controller"):
         checkpoints.kinematic_base(env, unknown)
