@@ -63,12 +63,6 @@ def kinematic_plan(base: dict) -> "kinematic.Plan":
         raise CheckpointError(f"{error}; retrain the residual on the current kinematic pianist") from None
 
 
-def check_kinematic_base(base: dict) -> None:
-    """Refuses a residual whose kinematic base was calibrated or planned differently from
-    any plan this package keeps."""
-    kinematic_plan(base)
-
-
 def kinematic_base(env, base: Optional[dict] = None):
     """The frozen kinematic base for `env`: at the plan `base` (a residual's saved base
     config) records, else the current one (the pianist needs the env's physics after a reset)."""

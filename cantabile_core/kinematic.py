@@ -304,22 +304,25 @@ def calibration_hash(path: Optional[Path] = None) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "uncalibrated"
 
 
+def _controller_hash(plan: Plan) -> str:
+    return hashlib.sha256(plan.fingerprint_text().encode()).hexdigest()[:16]
+
+
 def fingerprint(plan: Optional[Plan] = None) -> Dict[str, str]:
     """What defines the pianist a residual trains on: the strike calibration file and the
     controller's plan (a residual learnt on one is not valid on another)."""
-    plan = plan or PLAN
-    return {"calibration": calibration_hash(), "controller": hashlib.sha256(plan.fingerprint_text().encode()).hexdigest()[:16]}
+    return {"calibration": calibration_hash(), "controller": _controller_hash(plan or PLAN)}
 
 
 def plan_of(saved: Dict[str, str]) -> Plan:
     """The plan whose fingerprint a residual saved, under today's calibration; a
     ValueError that names what differs when there is none."""
-    for plan in PLANS.values():
-        if fingerprint(plan) == saved:
-            return plan
     now = fingerprint()
-    changed = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k)
-                     and not (k == "controller" and any(fingerprint(p)[k] == saved.get(k) for p in PLANS.values())))
+    kept = {_controller_hash(plan): plan for plan in PLANS.values()}
+    changed = [k for k in ("calibration", "controller")
+               if saved.get(k) != now[k] and not (k == "controller" and saved.get(k) in kept)]
+    if not changed:
+        return kept[saved["controller"]]
     raise ValueError(f"its kinematic base was built with another {' and '.join(changed)} "
                      f"(saved {[saved.get(k) for k in changed]}, now {[now.get(k) for k in changed]}; "
                      f"known plans {sorted(PLANS)})")

@@ -45,7 +45,7 @@ def kinematic_rows(song, baseline):
     return rows
 
 
-def residual_base_rows(song, configs, baseline_rows):
+def residual_base_rows(song, configs):
     """A shipped residual trained on an earlier plan of the kinematic pianist is compared
     with that plan (`kinematic_plan<N>`), the base it refines, not with today's."""
     plans = sorted({checkpoints.kinematic_plan(c["residual"]["base"]).version for c in configs
@@ -79,7 +79,7 @@ def collect():
         for sweep in sweeps:
             sweep["checkpoint"] = str(Path(sweep["checkpoint"]).relative_to(ROOT))
         rows += kinematic_rows(song, next((r for r in rows if r["method"] == "robopianist"), None))
-        rows += residual_base_rows(song, configs, rows)
+        rows += residual_base_rows(song, configs)
         if song_name in KINEMATIC_SWEEP_SONGS:
             sweeps.append(evaluation.intensity_sweep(song, "kinematic"))
         data["songs"][song_name] = {"rows": rows, "sweeps": sweeps, "fingering": fingering_comparison(dirs, rows)}

@@ -307,8 +307,7 @@ class Library:
             if e.id == "cli":
                 return e
         scores = self.note_f1(song_name)
-        ranked = sorted((e for e in entries if e.id in scores), key=lambda e: scores[e.id], reverse=True)
-        return ranked[0] if ranked else KINEMATIC
+        return max((e for e in entries if e.id in scores), key=lambda e: scores[e.id], default=KINEMATIC)
 
     def note_f1(self, song_name: str) -> Dict[str, float]:
         """The measured Note F1 per policy id for a song with shipped results ({} if none)."""
