@@ -12,8 +12,9 @@ the written onset:
 * `other`: in place and over the key, and still not sounded in time (depth, speed).
 
 Then every sounded onset that matches no written one, by cause: a re-strike of a key
-while it is held, a key struck by a finger that is striking or holding its own (a
-neighbour hit), or by a finger at rest. Last, the steps in which the two forearms are
+while it is held (split into keys that crept back over the threshold, sensed at velocity
+5 or less, and keys struck again), a key struck by a finger that is striking or holding
+its own (a neighbour hit), or by a finger at rest. Last, the steps in which the two forearms are
 in contact (MuJoCo contact distance below zero), which stops a hand short of its place.
 
     python scripts/diagnose_kinematic.py [--songs twinkle nocturne clair_de_lune] [--fingering auto|labels|ot]
@@ -30,6 +31,10 @@ from cantabile_core import kinematic, rollout, songs
 
 PLACE_TOLERANCE = 0.01  # m
 TIP_TOLERANCE = 0.008  # m, a third of a white key's width
+# A re-strike this soft (|omega| under 0.9 rad/s) is a held key that rose just past the
+# pressed threshold (0.5 deg from the bottom) and sank back: the finger holding it pushes
+# with about the key spring's force at the bottom, not a new strike.
+CREEP_VELOCITY = 5
 
 
 def diagnose(name: str, fingering: str = "auto") -> Dict[str, object]:
@@ -53,6 +58,7 @@ def diagnose(name: str, fingering: str = "auto") -> Dict[str, object]:
     metrics = result.metrics(with_audio=False)
     tips, slides = np.array(tips), np.array(slides)
     sounded = [(step, key) for step, key, _, _ in env.task.performance.onsets]
+    velocity_of = {(step, key): velocity for step, key, velocity, _ in env.task.performance.onsets}
     by_key = collections.defaultdict(list)
     for step, key in sounded:
         by_key[key].append(step)
@@ -91,7 +97,9 @@ def diagnose(name: str, fingering: str = "auto") -> Dict[str, object]:
         if (step, key) in matched:
             continue
         if any(s.key == key and s.onset < step < s.release + 2 for s in pianist.strokes):
-            extra["re-strike while held"] += 1
+            creep = velocity_of[(step, key)] <= CREEP_VELOCITY
+            extra["re-strike while held: the key crept back over the threshold" if creep else
+                  "re-strike while held: struck again"] += 1
             continue
         finger = int(np.argmin(np.abs(tips[min(step, len(tips) - 1), :, 1] - pianist.key_points[key, 1])))
         busy = any(s.finger == finger and s.onset - 3 <= step <= s.release for s in pianist.strokes)
@@ -110,7 +118,7 @@ def report(d: Dict[str, object]) -> str:
         lines.append(f"  {outcome:15s} {cause:20s} {n}")
     lines.append(f"sounded onsets matching no written note {sum(d['extra'].values())} (of {m['executed_onsets']}):")
     for cause, n in d["extra"].most_common():
-        lines.append(f"  {cause:42s} {n}")
+        lines.append(f"  {cause:62s} {n}")
     lines.append(f"forearms in contact in {d['contact_steps']} of {d['steps']} steps")
     return "\n".join(lines)
 

@@ -24,7 +24,11 @@ import numpy as np
 from cantabile_core import kinematic, rollout, songs
 
 SPACE = {
-    "slide_overshoot": [0.02, 0.05, 0.1],
+    "slide_overshoot": [0.05, 0.1, 0.2, 0.3, 0.4],
+    "lift_before_slide": [0.01, 0.015, 0.025],
+    "slide_clearance": [-0.01, -0.005, 0.0],
+    "strike_align": [0.008, 0.01, 0.0125, 0.015],
+    "settle_steps": [2, 3, 4],
     "travel_steps": [4, 6, 8, 10],
     "arrive_early": [0, 1, 2],
     "forearm_ty": [0.0, 0.01, 0.02, 0.03],

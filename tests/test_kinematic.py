@@ -164,6 +164,18 @@ def test_the_failure_breakdown_accounts_for_every_note():
     assert "written notes 34" in diagnose_kinematic.report(d)
 
 
+def test_the_thumb_reach_report_covers_each_band_of_a_black_key(capsys):
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import thumb_reach
+
+    assert thumb_reach.main(["--points", "3", "--ty", "0.06"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("forearm_ty 0.060, x in") == len(thumb_reach.BANDS)
+    assert "THJ3: kp 0.5 N m/rad" in out and "to hold it at the bottom" in out
+
+
 @pytest.mark.slow
 def test_it_plays_a_two_hand_excerpt():
     """The first bars of twinkle (both hands), no training."""
