@@ -57,10 +57,9 @@ def diagnose(name: str, fingering: str = "auto") -> Dict[str, object]:
     result = rollout.rollout(env, pianist, on_step=on_step)
     metrics = result.metrics(with_audio=False)
     tips, slides = np.array(tips), np.array(slides)
-    sounded = [(step, key) for step, key, _, _ in env.task.performance.onsets]
-    velocity_of = {(step, key): velocity for step, key, velocity, _ in env.task.performance.onsets}
+    sounded = [(step, key, velocity) for step, key, velocity, _ in env.task.performance.onsets]
     by_key = collections.defaultdict(list)
-    for step, key in sounded:
+    for step, key, _ in sounded:
         by_key[key].append(step)
 
     notes = collections.Counter()
@@ -93,11 +92,11 @@ def diagnose(name: str, fingering: str = "auto") -> Dict[str, object]:
         notes[(outcome, cause)] += 1
 
     extra = collections.Counter()
-    for step, key in sounded:
+    for step, key, velocity in sounded:
         if (step, key) in matched:
             continue
         if any(s.key == key and s.onset < step < s.release + 2 for s in pianist.strokes):
-            creep = velocity_of[(step, key)] <= CREEP_VELOCITY
+            creep = velocity <= CREEP_VELOCITY
             extra["re-strike while held: the key crept back over the threshold" if creep else
                   "re-strike while held: struck again"] += 1
             continue

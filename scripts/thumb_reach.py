@@ -38,7 +38,8 @@ def main(argv=None) -> int:
     index = {n: i for i, n in enumerate(names)}
     rest = ik.coordinates(data.qpos)
     black_top = float(pianist.key_tops[pianist.key_is_black].max())
-    grid = [np.linspace(ik.low[index[j]], ik.high[index[j]], args.points) for j in JOINTS]
+    sampled = [index[j] for j in JOINTS]
+    grid = [np.linspace(ik.low[i], ik.high[i], args.points) for i in sampled]
     thumb = ik.site_ids[0]
     print(f"thumb tip's lowest height above the black keys' top (m), the right hand, {args.points} points per joint:")
     for ty in args.ty:
@@ -46,7 +47,7 @@ def main(argv=None) -> int:
         for values in itertools.product(*grid):
             q = rest.copy()
             q[index["forearm_ty"]] = ty
-            q[[index[j] for j in JOINTS]] = values
+            q[sampled] = values
             ik.set(data.qpos, q)
             mujoco.mj_kinematics(model, data)
             x, _, z = data.site_xpos[thumb]
@@ -58,9 +59,8 @@ def main(argv=None) -> int:
                 f"{j} {v:+.2f}" for j, v in zip(JOINTS, values))
             print(f"  forearm_ty {ty:.3f}, x in [{band[0]:+.3f}, {band[1]:+.3f}): {where}")
     physics = env.physics
-    print("thumb servos (position actuators: torque = kp (command - angle), the command within the joint's range):")
-    for actuator in ik.hand.actuators:
-        name = actuator.name.split("_A_")[-1]
+    print("wrist and thumb servos (position actuators: torque = kp (command - angle), the command within the joint's range):")
+    for name, actuator in zip(names, ik.hand.actuators):
         if name.startswith("TH") or name.startswith("WR"):
             b = physics.bind(actuator)
             print(f"  {name}: kp {b.gainprm[0]:.1f} N m/rad, command range [{b.ctrlrange[0]:+.2f}, {b.ctrlrange[1]:+.2f}] rad, "
