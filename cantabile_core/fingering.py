@@ -1,6 +1,9 @@
-"""Discovered fingering: optimal-transport assignment of fingertips to keys (after RP1M).
+"""Discovered fingering, for a score that carries none: RP1M's optimal-transport
+assignment of fingertips to keys, and a fingering planned for what this hand model can
+play (`split_hands`, `plan_hand`, described below with their cost).
 
-When a score carries no fingering, at every control step the keys that must be down are
+Optimal transport (the reward term, and the kinematic pianist's discovered fingering up
+to its plan 3): at every control step the keys that must be down are
 assigned to fingertips by solving a small assignment problem on fingertip-to-key
 distances (scipy's `linear_sum_assignment`, the Hungarian method, over all ten
 fingertips at once). A fingertip farther than `REACH` from a key pays `OUT_OF_REACH`
@@ -11,7 +14,9 @@ shaping term applied to the assigned pairs:
     r_ot = mean_{(f, k) assigned} tolerance(||p_f - p_k||, bounds=(0, 0.01), margin=0.1)
 """
 
-from typing import List, Optional, Sequence, Tuple
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Sequence, Tuple
+import itertools
 
 import numpy as np
 from dm_control.utils.rewards import tolerance
@@ -60,3 +65,145 @@ def ot_reward(distances: Sequence[float]) -> float:
     if len(distances) == 0:
         return 0.0
     return float(np.mean(tolerance(np.asarray(distances), bounds=(0, FINGER_CLOSE), margin=FINGER_MARGIN, sigmoid="gaussian")))
+
+
+# --- Planned fingering: what this hand model can play ----------------------------------
+#
+# A score's fingering is written for a human hand. The simulated hand spans less (a
+# fingertip sounds 83% of its strokes within 1.5 cm across the keys of its place on the
+# hand, 35% beyond) and its thumb cannot press a black key at all (scripts/thumb_reach.py).
+# For a score without fingering, `split_hands` gives each note to a hand and `plan_hand`
+# chooses each hand's fingers, and the notes it leaves out, to lose the fewest frames of
+# sounding keys: a beam search over the hand's chords with the cost, in frames (steps),
+#
+#   cost = sum_{n left out} frames(n) + MISS_FRACTION * sum_{n: |dev(n)| > reach} frames(n)
+#          + MOVE * sum_i |place_i - place_{i-1}|
+#
+# where a chord's place (the hand's shift across the keys) is the mean of key y less finger
+# offset over the keys it sounds, its own and those still held (how the kinematic pianist
+# places its hand), and dev(n) is a key's distance from where its finger then sits.
+
+MISS_FRACTION = 0.65  # a stroke more than the reach from its finger's place sounds 35% of the time
+MOVE = 20.0  # frames per metre a hand slides between chords: of two plans otherwise equal, the stiller one
+HAND_SPAN = 0.165  # m: an octave (7 white keys x 23.5 mm); wider chords are split between the hands
+BEAM = 48  # partial plans kept per chord
+OVERLOAD = 1000.0  # frames per key beyond five, or per metre beyond HAND_SPAN, that one hand is given
+
+
+@dataclass(frozen=True)
+class HandNote:
+    """One written note: key, and control steps [onset, release)."""
+
+    key: int
+    onset: int
+    release: int
+
+
+@dataclass(frozen=True)
+class HandModel:
+    """What one hand can play: each finger's place across the keys on the hand (y, m,
+    thumb..little), how far across the keys a fingertip reaches from it, and the fingers
+    that cannot press a black key."""
+
+    offsets: Tuple[float, ...]
+    reach: float
+    no_black: Tuple[int, ...] = ()
+
+
+def _chords(notes: Sequence[HandNote], key_y: np.ndarray) -> List[Tuple[int, List[int]]]:
+    """(onset, note indices in order across the keys) per onset, in time order."""
+    chords: Dict[int, List[int]] = {}
+    for i, n in enumerate(notes):
+        chords.setdefault(n.onset, []).append(i)
+    return [(onset, sorted(chords[onset], key=lambda i: key_y[notes[i].key])) for onset in sorted(chords)]
+
+
+def _unroll(chain) -> List[tuple]:
+    """The pairs of a (pairs, earlier chain) list, chord by chord: a plan keeps its past
+    as a link to the plan it grew from, not a copy."""
+    out = []
+    while chain:
+        pairs, chain = chain
+        out.extend(pairs)
+    return out
+
+
+def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarray, hand: HandModel,
+              beam: int = BEAM) -> List[Optional[int]]:
+    """The finger (0-4) that plays each of one hand's notes, or None for a note the hand
+    leaves out, losing the fewest frames (the cost above). Fingers keep their order
+    across the keys, the keys still held included (no finger crosses another), a finger
+    holding a key takes no other, and no finger in `hand.no_black` gets a black key."""
+    offsets = [float(x) for x in hand.offsets]
+    across = sorted(range(5), key=lambda f: offsets[f])  # fingers in the order key y grows
+    y = [float(key_y[n.key]) for n in notes]
+    frames = [n.release - n.onset for n in notes]
+    black = [bool(key_black[n.key]) for n in notes]
+    # A partial plan: (cost, place, held (note, finger) pairs, its (note, finger) pairs as a chain);
+    # the hand starts where its offsets were measured, place 0.
+    plans = [(0.0, 0.0, (), None)]
+    for onset, new in _chords(notes, key_y):
+        expanded = {}
+        for cost, place, held, played in plans:
+            held = tuple((i, f) for i, f in held if notes[i].release > onset)
+            busy = {f for _, f in held}
+            free = [f for f in across if f not in busy]
+            for size in range(min(len(new), len(free)), -1, -1):
+                for chosen in itertools.combinations(new, size):
+                    left_out = sum(frames[i] for i in new if i not in chosen)
+                    for fingers in itertools.combinations(free, size):  # in order: no crossing within the chord
+                        pairs = tuple(zip(chosen, fingers))
+                        if any(black[i] and f in hand.no_black for i, f in pairs):
+                            continue
+                        sounding = held + pairs
+                        if not sounding:
+                            expanded.setdefault(("none", place), (cost + left_out, place, (), (pairs, played)))
+                            continue
+                        ordered = sorted(sounding, key=lambda p: offsets[p[1]])
+                        if any(y[a] >= y[b] for (a, _), (b, _) in zip(ordered, ordered[1:])):
+                            continue  # a new finger would cross one still holding its key
+                        here = sum(y[i] - offsets[f] for i, f in sounding) / len(sounding)
+                        far = sum(frames[i] for i, f in pairs if abs(y[i] - offsets[f] - here) > hand.reach)
+                        c = cost + left_out + MISS_FRACTION * far + MOVE * abs(here - place)
+                        key = (round(here, 3), tuple(sorted(sounding)))
+                        if key not in expanded or expanded[key][0] > c:
+                            expanded[key] = (c, here, sounding, (pairs, played))
+        plans = sorted(expanded.values(), key=lambda p: p[0])[:beam]
+    finger_of = dict(_unroll(plans[0][3]))
+    return [finger_of.get(i) for i in range(len(notes))]
+
+
+def split_hands(notes: Sequence[HandNote], key_y: np.ndarray, rest: Tuple[float, float],
+                span: float = HAND_SPAN, beam: int = BEAM) -> List[int]:
+    """Which hand (0 right, 1 left) plays each note of a score without fingering: at each
+    onset the lowest new keys go to the left hand and the rest to the right, split where
+    the hands slide least (MOVE per metre of each hand's mean key) and do not
+    cross. A hand may let go of the keys it holds (the frames it cuts count). A hand that
+    would hold more than five keys, or span more than `span`, pays OVERLOAD per key or
+    metre too many (`plan_hand` then leaves notes out). `rest`: each hand's place (its
+    mean key y) before it plays."""
+    y = [float(key_y[n.key]) for n in notes]
+    # A partial split: (cost, mean key y per hand, held notes per hand, its (note, hand) pairs as a chain).
+    splits = [(0.0, tuple(rest), ((), ()), None)]
+    for onset, new in _chords(notes, key_y):
+        expanded = {}
+        for cost, centre, held, given in splits:
+            held = tuple(tuple(i for i in h if notes[i].release > onset) for h in held)
+            for k, let_go in itertools.product(range(len(new) + 1), itertools.product((False, True), repeat=2)):
+                if any(g and not held[h] for h, g in enumerate(let_go)):
+                    continue
+                mine = (tuple(new[k:]), tuple(new[:k]))  # the k lowest go to the left hand
+                sounding = tuple((() if let_go[h] else held[h]) + mine[h] for h in (0, 1))
+                if sounding[0] and sounding[1] and max(y[i] for i in sounding[1]) >= min(y[i] for i in sounding[0]):
+                    continue  # the hands would cross (some k never does: the held keys are not crossed)
+                cut = sum(notes[i].release - onset for h in (0, 1) if let_go[h] for i in held[h])
+                over = sum(max(0, len(s) - 5) + max(0.0, max(y[i] for i in s) - min(y[i] for i in s) - span)
+                           for s in sounding if s)
+                here = tuple(sum(y[i] for i in sounding[h]) / len(sounding[h]) if sounding[h] else centre[h] for h in (0, 1))
+                c = cost + MOVE * sum(abs(here[h] - centre[h]) for h in (0, 1) if mine[h]) + OVERLOAD * over + cut
+                key = (tuple(round(x, 3) for x in here), tuple(tuple(sorted(s)) for s in sounding))
+                if key not in expanded or expanded[key][0] > c:
+                    expanded[key] = (c, here, sounding, (tuple((i, h) for h in (0, 1) for i in mine[h]), given))
+        splits = sorted(expanded.values(), key=lambda s: s[0])[:beam]
+    hand_of = dict(_unroll(splits[0][3]))
+    return [hand_of[i] for i in range(len(notes))]

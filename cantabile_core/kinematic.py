@@ -3,7 +3,10 @@
 A base policy that needs no training. At every 50 ms control step it
 
 1. **plans** where each of the ten fingertips should be, from the score and its
-   fingering (`strokes_from_labels`, `strokes_discovered`):
+   fingering: the score's labels (`strokes_from_labels`), or for a score without them
+   one planned for this hand (`strokes_planned`: each note to a hand, then to the finger
+   that loses the fewest frames of sounding keys, a thumb never on a black key; plans 2
+   and 3 used RP1M's nearest-fingertip assignment, `strokes_discovered`):
    * a finger whose next note is near waits above that key, at the height its strike
      falls from;
    * at the written onset it is driven through the key, with a strike (that height,
@@ -114,6 +117,11 @@ class Plan:
     # black key's side, and friction then holds it down and the hand in place.
     lift_before_slide: Optional[float] = None
     slide_clearance: Optional[float] = None
+    # Added in plan 4. m: a score without fingering is fingered for this hand
+    # (`strokes_planned`), whose fingertips sound 83% of their strokes within this distance
+    # across the keys of their places on the hand and 35% beyond (three bundled songs,
+    # plan 3); None: RP1M's nearest-fingertip assignment (`strokes_discovered`).
+    finger_reach: Optional[float] = None
 
     def fingerprint_text(self) -> str:
         """The settings as the residual fingerprint hashes them: each under its name in
@@ -129,6 +137,8 @@ PLANS: Dict[int, Plan] = {
     # 3: a hand lifts its fingers before it slides, and its slide may be commanded further
     # ahead (the left hand's leaps in the nocturne are 20-35 cm in 0.3 s).
     3: Plan(version=3, slide_overshoot=0.3, lift_before_slide=0.015, slide_clearance=-0.005),
+    # 4: a score without fingering is fingered for this hand (labelled scores play as in 3).
+    4: Plan(version=4, slide_overshoot=0.3, lift_before_slide=0.015, slide_clearance=-0.005, finger_reach=0.015),
 }
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
@@ -209,6 +219,26 @@ def strokes_discovered(targets, key_positions: np.ndarray, rest_tips: np.ndarray
             mine = [(notes[i][0], f) for i, f in pairs if (f >= 5) == bool(hand)]
             if mine:
                 hand_shift[hand] = np.mean([key_positions[k, 1] - rest_tips[f, 1] for k, f in mine])
+    return sorted(strokes, key=lambda s: (s.onset, s.key))
+
+
+def strokes_planned(targets, key_positions: np.ndarray, key_black: np.ndarray, press_offsets: np.ndarray,
+                    reach: float) -> List[Stroke]:
+    """Fingering planned for this hand model (`fingering.split_hands`, `fingering.plan_hand`):
+    each note goes to a hand, then to the finger that loses the fewest frames of sounding
+    keys, where a fingertip reaches `reach` across the keys from its place on the hand
+    (`press_offsets`) and a thumb never takes a black key. Notes no finger can play are
+    left out."""
+    runs = [fingering_lib.HandNote(key, onset, release) for key, onset, release in _note_runs(targets.active)]
+    key_y = key_positions[:, 1]
+    hands = fingering_lib.split_hands(runs, key_y, (float(np.mean(press_offsets[:5, 1])), float(np.mean(press_offsets[5:, 1]))))
+    strokes = []
+    for hand in (0, 1):
+        mine = [n for n, h in zip(runs, hands) if h == hand]
+        model = fingering_lib.HandModel(tuple(press_offsets[5 * hand : 5 * hand + 5, 1]), reach, no_black=(0,))
+        for n, finger in zip(mine, fingering_lib.plan_hand(mine, key_y, key_black, model)):
+            if finger is not None:
+                strokes.append(Stroke(5 * hand + finger, n.key, n.onset, n.release, int(targets.onset_velocity[n.onset, n.key])))
     return sorted(strokes, key=lambda s: (s.onset, s.key))
 
 
@@ -434,6 +464,8 @@ class KinematicPianist:
             mode = self.task.fingering_mode if self.task.fingering_mode in ("labels", "ot") else "ot"
         if mode == "labels":
             self.strokes = strokes_from_labels(targets)
+        elif self.plan.finger_reach is not None:
+            self.strokes = strokes_planned(targets, self.key_points, self.key_is_black, self.press_offsets, self.plan.finger_reach)
         else:
             self.strokes = strokes_discovered(targets, self.key_points, self.press_offsets)
         self.fingering_mode = mode

@@ -106,6 +106,7 @@ def test_discovered_fingering_gives_every_note_a_finger_of_the_right_hand():
     pianist = kinematic.KinematicPianist(env)
     assert pianist.fingering_mode == "ot"
     labelled = kinematic.strokes_from_labels(env.task.targets)
+    # twinkle's two voices fit the hands: every note is played
     assert sorted((s.key, s.onset) for s in pianist.strokes) == sorted((s.key, s.onset) for s in labelled)
     for finger in range(10):  # no finger holds two keys at once
         mine = sorted((s.onset, s.release) for s in pianist.strokes if s.finger == finger)
@@ -114,6 +115,9 @@ def test_discovered_fingering_gives_every_note_a_finger_of_the_right_hand():
     lowest = min(pianist.strokes, key=lambda s: s.key)
     highest = max(pianist.strokes, key=lambda s: s.key)
     assert lowest.finger >= 5 and highest.finger < 5
+    # and the plans before 4 still assign by nearest fingertip (their residuals replay on it)
+    plan3 = kinematic.KinematicPianist(env, plan=kinematic.PLANS[3])
+    assert plan3.strokes == kinematic.strokes_discovered(env.task.targets, plan3.key_points, plan3.press_offsets)
 
 
 def test_a_score_with_p_and_f_passages_is_played_softer_and_louder():
@@ -249,7 +253,7 @@ def test_a_shipped_residual_replays_on_the_plan_it_learnt_on_and_an_unknown_plan
         policy = checkpoints.load_policy(ckpt, env)
         assert policy.base.plan is checkpoints.kinematic_plan(base)
         plans[song] = policy.base.plan.version
-    assert plans == {"nocturne": kinematic.PLAN.version, "clair_de_lune": 2}  # Clair de Lune's learnt on plan 2
+    assert plans == {"nocturne": 3, "clair_de_lune": 2}
     unknown = dict(base, kinematic=dict(base["kinematic"], controller="0" * 16))
     with pytest.raises(checkpoints.CheckpointError, match="controller"):
         checkpoints.kinematic_base(env, unknown)

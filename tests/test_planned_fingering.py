@@ -1,0 +1,55 @@
+"""The fingering planned for what the simulated hand can play (`fingering.split_hands`,
+`fingering.plan_hand`), on a few keys a centimetre apart: no simulator."""
+
+import numpy as np
+
+from cantabile_core import fingering
+from cantabile_core.fingering import HandModel, HandNote
+
+# Keys along y, 2 cm apart; keys 3 and 8 are black.
+KEY_Y = np.arange(12) * 0.02
+BLACK = np.zeros(12, dtype=bool)
+BLACK[[3, 8]] = True
+# A right hand whose fingers sit 2 cm apart, thumb at 0 (key 0 when the hand is at place 0).
+HAND = HandModel(offsets=(0.0, 0.02, 0.04, 0.06, 0.08), reach=0.015, no_black=(0,))
+
+
+def test_a_chord_under_the_hand_is_played_finger_by_key_without_moving():
+    notes = [HandNote(k, 0, 10) for k in (0, 1, 2, 4)]
+    assert fingering.plan_hand(notes, KEY_Y, BLACK, HAND) == [0, 1, 2, 4]
+
+
+def test_the_thumb_never_takes_a_black_key_and_fingers_never_cross():
+    # five keys in a row need all five fingers, the thumb on the lowest, black key
+    notes = [HandNote(k, 0, 10) for k in (3, 4, 5, 6, 7)]
+    assert fingering.plan_hand(notes, KEY_Y, BLACK, HandModel(HAND.offsets, HAND.reach)) == [0, 1, 2, 3, 4]
+    assert fingering.plan_hand(notes, KEY_Y, BLACK, HAND) == [None, 1, 2, 3, 4]
+    held = [HandNote(5, 0, 30), HandNote(4, 10, 20)]  # key 4 struck under a held key 5
+    first, second = fingering.plan_hand(held, KEY_Y, BLACK, HAND)
+    assert second < first, "the finger on the lower key is the one lower on the hand"
+
+
+def test_a_chord_wider_than_the_hand_leaves_out_its_shortest_note():
+    # keys 0 and 11 are 22 cm apart: the hand's five fingers span 8 cm and a reach each side
+    notes = [HandNote(0, 0, 40), HandNote(11, 0, 4)]
+    fingers = fingering.plan_hand(notes, KEY_Y, BLACK, HAND)
+    assert fingers[0] is not None and fingers[1] is None
+
+
+def test_six_keys_at_once_leave_one_out():
+    notes = [HandNote(k, 0, 10 + k) for k in (0, 1, 2, 4, 5, 6)]
+    fingers = fingering.plan_hand(notes, KEY_Y, BLACK, HAND)
+    assert sum(f is None for f in fingers) == 1 and fingers[0] is None  # the shortest goes
+    played = [f for f in fingers if f is not None]
+    assert played == sorted(played) and len(set(played)) == 5
+
+
+def test_two_voices_split_low_to_the_left_hand_and_the_hands_never_cross():
+    # a bass line (keys 0-2) under a melody (keys 9-11), each voice within one hand's span
+    notes = [HandNote(k, 10 * i, 10 * i + 10) for i, k in enumerate((0, 1, 2, 1))]
+    notes += [HandNote(k, 10 * i, 10 * i + 5) for i, k in enumerate((11, 9, 10, 11))]
+    hands = fingering.split_hands(notes, KEY_Y, rest=(0.2, 0.0), span=0.1)
+    assert hands == [1] * 4 + [0] * 4
+    # a chord that spans more than one hand is split at its widest gap, not handed to one hand
+    chord = [HandNote(k, 0, 10) for k in (0, 1, 10, 11)]
+    assert fingering.split_hands(chord, KEY_Y, rest=(0.2, 0.0), span=0.1) == [1, 1, 0, 0]
