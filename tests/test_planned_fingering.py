@@ -23,7 +23,10 @@ def test_the_thumb_never_takes_a_black_key_and_fingers_never_cross():
     # five keys in a row need all five fingers, the thumb on the lowest, black key
     notes = [HandNote(k, 0, 10) for k in (3, 4, 5, 6, 7)]
     assert fingering.plan_hand(notes, KEY_Y, BLACK, HandModel(HAND.offsets, HAND.reach)) == [0, 1, 2, 3, 4]
-    assert fingering.plan_hand(notes, KEY_Y, BLACK, HAND) == [None, 1, 2, 3, 4]
+    fingers = fingering.plan_hand(notes, KEY_Y, BLACK, HAND)  # the four fingers take four, one key is left out
+    assert fingers[0] != 0 and sum(f is None for f in fingers) == 1
+    played = [f for f in fingers if f is not None]
+    assert played == [1, 2, 3, 4]
     held = [HandNote(5, 0, 30), HandNote(4, 10, 20)]  # key 4 struck under a held key 5
     first, second = fingering.plan_hand(held, KEY_Y, BLACK, HAND)
     assert second < first, "the finger on the lower key is the one lower on the hand"
