@@ -7,7 +7,10 @@ two IK solvers the issue names, on the same problem in the same process.
 * the controller alone (`act()` without the step), which is what the 3 ms budget counts;
 * mink with daqp: one QP per IK iteration over the whole model's velocities, with one
   3-D FrameTask per fingertip site and a PostureTask, as many iterations as the
-  controller runs, from the same states.
+  controller runs, from the same states;
+* planning the fingering of a score without labels before it plays (`strokes_planned`,
+  plan 4) against the nearest-fingertip assignment it replaced (`strokes_discovered`),
+  per note of the song.
 
 Rounds interleave the variants so machine noise hits them alike. Prints milliseconds
 per step, ratios against the baseline, and the CPU model.
@@ -21,7 +24,7 @@ import time
 
 import numpy as np
 
-from cantabile_core import rollout, songs
+from cantabile_core import kinematic, rollout, songs
 
 
 def cpu_model() -> str:
@@ -105,6 +108,20 @@ def time_mink(solver: MinkSolver, states) -> float:
     return (time.perf_counter() - start) / len(states)
 
 
+def time_fingering(pianist) -> dict:
+    """Seconds per written note of planning the song's fingering, and of assigning it by
+    nearest fingertip."""
+    targets = pianist.task.targets
+    start = time.perf_counter()
+    kinematic.strokes_planned(targets, pianist.key_points, pianist.key_is_black, pianist.press_offsets,
+                              kinematic.PLAN.finger_reach)
+    middle = time.perf_counter()
+    kinematic.strokes_discovered(targets, pianist.key_points, pianist.press_offsets)
+    end = time.perf_counter()
+    notes = len(kinematic.note_runs(targets.active))
+    return {"planned": (middle - start) / notes, "discovered": (end - middle) / notes, "notes": notes}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--song", default="nocturne")
@@ -126,6 +143,9 @@ def main() -> None:
         if solver is not None:
             results["mink"].append(time_mink(solver, states))
     ms = {k: 1000 * float(np.median(v)) for k, v in results.items() if v}
+    fingering = [time_fingering(pianist) for _ in range(args.rounds)]
+    planned_ms = 1000 * float(np.median([f["planned"] for f in fingering]))
+    discovered_ms = 1000 * float(np.median([f["discovered"] for f in fingering]))
     print(f"{cpu_model()}, {args.song}, {args.steps} steps x {args.rounds} rounds (medians)")
     print(f"  env step, zero policy        {ms['zero']:7.2f} ms   ({1000 / ms['zero']:.0f} steps/s)")
     print(f"  env step, kinematic pianist  {ms['kinematic']:7.2f} ms   ({1000 / ms['kinematic']:.0f} steps/s, "
@@ -134,6 +154,9 @@ def main() -> None:
     if "mink" in ms:
         print(f"  mink + daqp, same problem    {ms['mink']:7.2f} ms per control step "
               f"({ms['mink'] / ms['controller']:.1f}x the DLS controller)")
+    print(f"  fingering planned for the hand {planned_ms:5.2f} ms per note, once before playing "
+          f"({planned_ms / discovered_ms:.0f}x the nearest-fingertip assignment's {discovered_ms:.2f}; "
+          f"{fingering[0]['notes']} notes)")
 
 
 if __name__ == "__main__":

@@ -69,9 +69,10 @@ def ot_reward(distances: Sequence[float]) -> float:
 
 # --- Planned fingering: what this hand model can play ----------------------------------
 #
-# A score's fingering is written for a human hand. The simulated hand spans less (a
-# fingertip sounds 83% of its strokes within 1.5 cm across the keys of its place on the
-# hand, 35% beyond) and its thumb cannot press a black key at all (scripts/thumb_reach.py).
+# A score's fingering is written for a human hand. The simulated hand spans less (over the
+# three bundled songs' labelled strokes, a fingertip sounds 83% of those within 1.5 cm
+# across the keys of its place on the hand, 37% of those beyond: scripts/diagnose_kinematic.py)
+# and its thumb cannot press a black key at all (scripts/thumb_reach.py).
 # For a score without fingering, `split_hands` gives each note to a hand and `plan_hand`
 # chooses each hand's fingers, and the notes it leaves out, to lose the fewest frames of
 # sounding keys: a beam search over the hand's chords with the cost, in frames (steps),
@@ -83,7 +84,7 @@ def ot_reward(distances: Sequence[float]) -> float:
 # offset over the keys it sounds, its own and those still held (how the kinematic pianist
 # places its hand), and dev(n) is a key's distance from where its finger then sits.
 
-MISS_FRACTION = 0.65  # a stroke more than the reach from its finger's place sounds 35% of the time
+MISS_FRACTION = 0.65  # of a stroke's frames lost when it is beyond the reach: about a third sound (37%)
 MOVE = 20.0  # frames per metre a hand slides between chords: of two plans otherwise equal, the stiller one
 HAND_SPAN = 0.165  # m: an octave (7 white keys x 23.5 mm); wider chords are split between the hands
 BEAM = 48  # partial plans kept per chord

@@ -119,8 +119,9 @@ class Plan:
     slide_clearance: Optional[float] = None
     # Added in plan 4. m: a score without fingering is fingered for this hand
     # (`strokes_planned`), whose fingertips sound 83% of their strokes within this distance
-    # across the keys of their places on the hand and 35% beyond (three bundled songs,
-    # plan 3); None: RP1M's nearest-fingertip assignment (`strokes_discovered`).
+    # across the keys of their places on the hand and 37% beyond (the three bundled songs'
+    # labels, scripts/diagnose_kinematic.py); None: RP1M's nearest-fingertip assignment
+    # (`strokes_discovered`).
     finger_reach: Optional[float] = None
 
     def fingerprint_text(self) -> str:
@@ -169,8 +170,8 @@ class Strike:
     drive: float
 
 
-def _note_runs(active: np.ndarray) -> List[Tuple[int, int, int]]:
-    """(key, onset, release) for every run of consecutive active steps."""
+def note_runs(active: np.ndarray) -> List[Tuple[int, int, int]]:
+    """(key, onset, release) for every run of consecutive active steps: the written notes."""
     runs = []
     steps = len(active)
     for key in range(active.shape[1]):
@@ -184,7 +185,7 @@ def _note_runs(active: np.ndarray) -> List[Tuple[int, int, int]]:
 def strokes_from_labels(targets) -> List[Stroke]:
     """The score's own fingering (RoboPianist's `part`: 0-9)."""
     strokes = []
-    for key, onset, release in _note_runs(targets.active):
+    for key, onset, release in note_runs(targets.active):
         finger = int(targets.fingering[onset, key])
         if finger < 0:
             raise ValueError(f"key {key} at step {onset} has no fingering label")
@@ -196,7 +197,7 @@ def strokes_discovered(targets, key_positions: np.ndarray, rest_tips: np.ndarray
     """Fingering discovered by assignment (`fingering.assign`, RP1M-style) on planned
     fingertips: at each onset step the new keys go to the free fingertips nearest them,
     where each hand's fingertips sit at their rest offsets around the hand's last place."""
-    runs = _note_runs(targets.active)
+    runs = note_runs(targets.active)
     by_onset: Dict[int, List[Tuple[int, int]]] = {}
     for key, onset, release in runs:
         by_onset.setdefault(onset, []).append((key, release))
@@ -229,7 +230,7 @@ def strokes_planned(targets, key_positions: np.ndarray, key_black: np.ndarray, p
     keys, where a fingertip reaches `reach` across the keys from its place on the hand
     (`press_offsets`) and a thumb never takes a black key. Notes no finger can play are
     left out."""
-    runs = [fingering_lib.HandNote(key, onset, release) for key, onset, release in _note_runs(targets.active)]
+    runs = [fingering_lib.HandNote(key, onset, release) for key, onset, release in note_runs(targets.active)]
     key_y = key_positions[:, 1]
     hands = fingering_lib.split_hands(runs, key_y, (float(np.mean(press_offsets[:5, 1])), float(np.mean(press_offsets[5:, 1]))))
     strokes = []

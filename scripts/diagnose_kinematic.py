@@ -15,7 +15,9 @@ Then every sounded onset that matches no written one, by cause: a re-strike of a
 while it is held (split into keys that crept back over the threshold, sensed at velocity
 5 or less, and keys struck again), a key struck by a finger that is striking or holding
 its own (a neighbour hit), or by a finger at rest. Last, the steps in which the two forearms are
-in contact (MuJoCo contact distance below zero), which stops a hand short of its place.
+in contact (MuJoCo contact distance below zero), which stops a hand short of its place,
+and how often a stroke sounds with its key within 1.5 cm across the keys of its finger's
+planned place on the hand and beyond it (the reach the planned fingering assumes).
 
     python scripts/diagnose_kinematic.py [--songs twinkle nocturne clair_de_lune] [--fingering auto|labels|ot]
 """
@@ -31,6 +33,7 @@ from cantabile_core import kinematic, rollout, songs
 
 PLACE_TOLERANCE = 0.01  # m
 TIP_TOLERANCE = 0.008  # m, a third of a white key's width
+REACH = 0.015  # m: the planned fingering's reach (`kinematic.Plan.finger_reach`), whose hit rates the report gives
 # A re-strike this soft (|omega| under 0.9 rad/s) is a held key that rose just past the
 # pressed threshold (0.5 deg from the bottom) and sank back: the finger holding it pushes
 # with about the key spring's force at the bottom, not a new strike.
@@ -64,6 +67,7 @@ def diagnose(name: str, fingering: str = "auto") -> Dict[str, object]:
 
     notes = collections.Counter()
     matched = set()
+    reach = collections.Counter()  # (within REACH of the finger's place?, sounded within 2 steps?)
     for stroke in pianist.strokes:
         offsets = [step - stroke.onset for step in by_key[stroke.key]]
         offset = min(offsets, key=abs, default=None)
@@ -77,6 +81,10 @@ def diagnose(name: str, fingering: str = "auto") -> Dict[str, object]:
             outcome = "missed"
         if offset is not None and abs(offset) <= 2:
             matched.add((stroke.onset + offset, stroke.key))
+        if not (stroke.finger % 5 == 0 and pianist.key_is_black[stroke.key]):
+            place = pianist.press_offsets[stroke.finger, 1] + pianist._hand_shift(stroke.finger, stroke.onset)
+            within = abs(pianist.key_points[stroke.key, 1] - place) <= REACH
+            reach[(within, offset is not None and abs(offset) <= 2)] += 1
         if outcome == "on time":
             notes[(outcome, "")] += 1
             continue
@@ -105,21 +113,33 @@ def diagnose(name: str, fingering: str = "auto") -> Dict[str, object]:
         extra["neighbour of a striking or holding finger" if busy else "a resting finger"] += 1
     return {"song": name, "fingering": pianist.fingering_mode, "metrics": metrics, "notes": notes,
             "extra": extra, "contact_steps": int(np.sum(contact)), "steps": len(contact),
-            "strokes": len(pianist.strokes)}
+            "strokes": len(pianist.strokes), "reach": reach, "written": len(kinematic.note_runs(env.task.targets.active))}
 
 
 def report(d: Dict[str, object]) -> str:
     m = d["metrics"]
     lines = [f"## {d['song']} (fingering {d['fingering']}): Note F1 {m['note_f1']:.3f}, Onset F1 {m['onset_f1']:.3f}, "
              f"Velocity F1 {m['velocity_f1']:.3f}",
-             f"written notes {d['strokes']}:"]
+             f"written notes {d['written']}, {d['written'] - d['strokes']} of them left out by the fingering; "
+             f"the {d['strokes']} played:"]
     for (outcome, cause), n in sorted(d["notes"].items()):
         lines.append(f"  {outcome:15s} {cause:20s} {n}")
     lines.append(f"sounded onsets matching no written note {sum(d['extra'].values())} (of {m['executed_onsets']}):")
     for cause, n in d["extra"].most_common():
         lines.append(f"  {cause:62s} {n}")
     lines.append(f"forearms in contact in {d['contact_steps']} of {d['steps']} steps")
+    lines.append(reach_line(d["reach"]))
     return "\n".join(lines)
+
+
+def reach_line(reach: collections.Counter) -> str:
+    """How often a stroke sounds (within 2 steps) with its key within REACH across the keys
+    of its finger's planned place on the hand, and beyond (thumbs on black keys aside)."""
+    parts = []
+    for within, name in ((True, f"within {REACH * 100:.1f} cm"), (False, "beyond")):
+        n = reach[(within, True)] + reach[(within, False)]
+        parts.append(f"{name}: {reach[(within, True)]} of {n} sounded" + (f" ({reach[(within, True)] / n:.0%})" if n else ""))
+    return "strokes whose key lies, across the keys, from their finger's place on the hand " + "; ".join(parts)
 
 
 def main(argv=None) -> int:
@@ -127,8 +147,13 @@ def main(argv=None) -> int:
     parser.add_argument("--songs", nargs="+", default=list(songs.BUNDLED))
     parser.add_argument("--fingering", default="auto", choices=("auto", "labels", "ot"))
     args = parser.parse_args(argv)
+    total = collections.Counter()
     for name in args.songs:
-        print(report(diagnose(name, args.fingering)), flush=True)
+        d = diagnose(name, args.fingering)
+        total += d["reach"]
+        print(report(d), flush=True)
+    if len(args.songs) > 1:
+        print(f"## all {len(args.songs)} songs\n{reach_line(total)}")
     return 0
 
 

@@ -33,29 +33,29 @@ def shipped():
     return out
 
 
+def untrained_row(song, policy: str, fingering: str, baseline, trained_on: str = "no training") -> dict:
+    """A policy that needs no training, evaluated like a checkpoint, with its change
+    against the song's baseline row where there is one."""
+    row = evaluation.evaluate_untrained(song, policy, fingering, taus=C.TAU_TABLE)
+    row.update(trained_on=trained_on, budget_steps=0, protocol=None, device=None, base_steps=None)
+    if baseline is not None:
+        row["relative"] = {k: None if row[k] is None or baseline[k] in (None, 0) else (row[k] - baseline[k]) / abs(baseline[k])
+                           for k in metrics.METRIC_KEYS}
+    return row
+
+
 def kinematic_rows(song, baseline):
     """The score-driven pianist, no training: with the song's labels and with them hidden."""
-    modes = ("labels", "ot") if song.has_fingering else ("ot",)
-    rows = [evaluation.evaluate_untrained(song, "kinematic", mode, taus=C.TAU_TABLE) for mode in modes]
-    for row in rows:
-        row.update(trained_on="no training", budget_steps=0, protocol=None, device=None, base_steps=None)
-        if baseline is not None:
-            row["relative"] = {k: None if row[k] is None or baseline[k] in (None, 0) else (row[k] - baseline[k]) / abs(baseline[k])
-                               for k in metrics.METRIC_KEYS}
-    return rows
+    return [untrained_row(song, "kinematic", mode, baseline) for mode in (("labels", "ot") if song.has_fingering else ("ot",))]
 
 
-def residual_base_rows(song, configs):
+def residual_base_rows(song, configs, baseline):
     """A shipped residual trained on an earlier plan of the kinematic pianist is compared
     with that plan (`kinematic_plan<N>`), the base it refines, not with today's."""
     plans = sorted({checkpoints.kinematic_plan(c["residual"]["base"]).version for c in configs
                     if evaluation.method_label(c) == "residual_kinematic"} - {kinematic.PLAN.version})
-    rows = [evaluation.evaluate_untrained(song, f"kinematic_plan{v}", "labels" if song.has_fingering else "ot",
-                                          taus=C.TAU_TABLE) for v in plans]
-    for row, v in zip(rows, plans):
-        row.update(trained_on=f"no training (plan {v}, the shipped residual's base)", budget_steps=0, protocol=None,
-                   device=None, base_steps=None)
-    return rows
+    return [untrained_row(song, f"kinematic_plan{v}", "labels" if song.has_fingering else "ot", baseline,
+                          trained_on=f"no training (plan {v}, the shipped residual's base)") for v in plans]
 
 
 def collect():
@@ -78,8 +78,9 @@ def collect():
                   if config.get("intensity_randomization") or evaluation.method_label(config) == "residual_kinematic"]
         for sweep in sweeps:
             sweep["checkpoint"] = str(Path(sweep["checkpoint"]).relative_to(ROOT))
-        rows += kinematic_rows(song, next((r for r in rows if r["method"] == "robopianist"), None))
-        rows += residual_base_rows(song, configs)
+        baseline = next((r for r in rows if r["method"] == "robopianist"), None)
+        rows += kinematic_rows(song, baseline)
+        rows += residual_base_rows(song, configs, baseline)
         if song_name in KINEMATIC_SWEEP_SONGS:
             sweeps.append(evaluation.intensity_sweep(song, "kinematic"))
         data["songs"][song_name] = {"rows": rows, "sweeps": sweeps, "fingering": fingering_comparison(dirs, rows)}

@@ -123,8 +123,9 @@ def add_commands(sub) -> None:
                    help="a trained checkpoint directory: its deterministic policy, in the task it trained in")
     p.add_argument("--intensity", type=positive_number, default=C.INTENSITY_DEFAULT)
     p.add_argument("--fingering", choices=("auto", "labels", "ot"), default="auto",
-                   help="without --checkpoint: the song's labels, or fingering discovered by assignment (ot; "
-                        "labels hidden); auto uses labels where the song has them")
+                   help="without --checkpoint: the song's labels, or fingering discovered without them (ot; "
+                        "labels hidden: the kinematic pianist plans it for the hand, its plans 2-3 and "
+                        "trained policies assign by nearest fingertip); auto uses labels where the song has them")
     p.add_argument("--seed", type=int, default=0, help="initial state (and the random policy); 0 is what `cantabile eval` plays")
     p.add_argument("--tau", type=positive_number, default=C.VELOCITY_F1_TOLERANCE)
     p.add_argument("--out", type=Path, required=True)
