@@ -210,6 +210,9 @@ def render(data) -> str:
                       "| commanded c | achieved | Vel F1 vs commanded | matched onsets |", "|---|---|---|---|"]
             for s in sweep["rows"]:
                 lines.append(f"| {s['commanded']:.1f} | {_f(s['achieved'])} | {_f(s['velocity_f1'])} | {s['matched_onsets']} |")
+        hidden = kinematic_fingering_note(rows)
+        if hidden:
+            lines += ["", hidden]
         fing = block.get("fingering")
         if fing:
             lines += ["", "Discovered fingering: the `e2e_ot` row trained with the song's fingering labels hidden "
@@ -239,6 +242,21 @@ def render(data) -> str:
 
 
 SHORTFALL = Path(__file__).with_name("results_notes.md").read_text().strip() if Path(__file__).with_name("results_notes.md").exists() else ""
+
+
+def kinematic_fingering_note(rows) -> str:
+    """The kinematic pianist with the song's labels against with them hidden (the
+    discovered-fingering criterion: Note F1 within 0.05 of the labelled run)."""
+    labels = next((r for r in rows if r["method"] == "kinematic"), None)
+    hidden = next((r for r in rows if r["method"] == "kinematic_ot"), None)
+    if not (labels and hidden):
+        return ""
+    gap = hidden["note_f1"] - labels["note_f1"]
+    return (f"The kinematic pianist with the labels hidden (`kinematic_ot`: fingering planned for the hand, "
+            f"`fingering.plan_hand`) against with them (`kinematic`): Note F1 {_f(labels['note_f1'])} -> "
+            f"{_f(hidden['note_f1'])} ({gap:+.3f}), Onset F1 {_f(labels['onset_f1'])} -> {_f(hidden['onset_f1'])}, "
+            f"Velocity F1 {_f(labels['velocity_f1'])} -> {_f(hidden['velocity_f1'])}: "
+            + ("within" if gap >= -0.05 else "not within") + " 0.05 of the labelled run on Note F1.")
 
 
 def residual_on_kinematic_note(rows) -> str:
