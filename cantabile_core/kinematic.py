@@ -133,14 +133,12 @@ class Plan:
         return json.dumps(values, sort_keys=True, default=list)
 
 
-PLANS: Dict[int, Plan] = {
-    2: Plan(version=2),
-    # 3: a hand lifts its fingers before it slides, and its slide may be commanded further
-    # ahead (the left hand's leaps in the nocturne are 20-35 cm in 0.3 s).
-    3: Plan(version=3, slide_overshoot=0.3, lift_before_slide=0.015, slide_clearance=-0.005),
-    # 4: a score without fingering is fingered for this hand (labelled scores play as in 3).
-    4: Plan(version=4, slide_overshoot=0.3, lift_before_slide=0.015, slide_clearance=-0.005, finger_reach=0.015),
-}
+PLANS: Dict[int, Plan] = {2: Plan(version=2)}
+# 3: a hand lifts its fingers before it slides, and its slide may be commanded further
+# ahead (the left hand's leaps in the nocturne are 20-35 cm in 0.3 s).
+PLANS[3] = Plan(version=3, slide_overshoot=0.3, lift_before_slide=0.015, slide_clearance=-0.005)
+# 4: plan 3, and a score without fingering is fingered for this hand (labelled scores play as in 3).
+PLANS[4] = dataclasses.replace(PLANS[3], version=4, finger_reach=0.015)
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
 
@@ -643,7 +641,9 @@ class KinematicPianist:
             roles.append(role)
         return targets, roles, drives
 
-    def _hand_shift(self, finger: int, t: int) -> float:
+    def hand_shift(self, finger: int, t: int) -> float:
+        """How far the finger's hand is planned to be, at step t, from its rest place across
+        the keys (m, along key y): the finger's place is its press offset plus this."""
         hand = 1 if finger >= 5 else 0
         plan = self.forearm_plan[hand]
         tx = plan[min(t, len(plan) - 1), 0]
@@ -651,7 +651,7 @@ class KinematicPianist:
 
     def _out_of_reach(self, stroke: Stroke, t: int) -> bool:
         """Whether the hand has left (or not yet reached) the place it plays `stroke` from."""
-        return abs(self._hand_shift(stroke.finger, t) - self._hand_shift(stroke.finger, stroke.onset)) > self.plan.hold_reach
+        return abs(self.hand_shift(stroke.finger, t) - self.hand_shift(stroke.finger, stroke.onset)) > self.plan.hold_reach
 
     def press_point(self, finger: int, key: int) -> np.ndarray:
         """Where `finger` presses `key` (world xyz): the key's point, or for a thumb on a
@@ -705,7 +705,7 @@ class KinematicPianist:
             point[2] += height if upcoming.onset - t <= self.plan.settle_steps else max(height, self.plan.hover_height)
             return point, "hover", np.nan
         point = self.rest_tips[finger].copy()
-        point[1] += self._hand_shift(finger, t)
+        point[1] += self.hand_shift(finger, t)
         point[0] = self.plan.rest_x
         point[2] = self.key_tops.max() + self.plan.hover_height
         return point, "rest", np.nan

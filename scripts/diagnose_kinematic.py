@@ -33,7 +33,7 @@ from cantabile_core import kinematic, rollout, songs
 
 PLACE_TOLERANCE = 0.01  # m
 TIP_TOLERANCE = 0.008  # m, a third of a white key's width
-REACH = 0.015  # m: the planned fingering's reach (`kinematic.Plan.finger_reach`), whose hit rates the report gives
+REACH = kinematic.PLAN.finger_reach  # m: the planned fingering's reach, whose hit rates the report gives
 # A re-strike this soft (|omega| under 0.9 rad/s) is a held key that rose just past the
 # pressed threshold (0.5 deg from the bottom) and sank back: the finger holding it pushes
 # with about the key spring's force at the bottom, not a new strike.
@@ -82,7 +82,7 @@ def diagnose(name: str, fingering: str = "auto") -> Dict[str, object]:
         if offset is not None and abs(offset) <= 2:
             matched.add((stroke.onset + offset, stroke.key))
         if not (stroke.finger % 5 == 0 and pianist.key_is_black[stroke.key]):
-            place = pianist.press_offsets[stroke.finger, 1] + pianist._hand_shift(stroke.finger, stroke.onset)
+            place = pianist.press_offsets[stroke.finger, 1] + pianist.hand_shift(stroke.finger, stroke.onset)
             within = abs(pianist.key_points[stroke.key, 1] - place) <= REACH
             reach[(within, offset is not None and abs(offset) <= 2)] += 1
         if outcome == "on time":
