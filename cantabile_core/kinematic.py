@@ -123,6 +123,27 @@ class Plan:
     # labels, scripts/diagnose_kinematic.py); None: RP1M's nearest-fingertip assignment
     # (`strokes_discovered`).
     finger_reach: Optional[float] = None
+    # Added in plan 5. m below the top: a strike from resting on its key (height 0) may also
+    # be aimed this shallow, for the notes softer than one aimed `strike_depth` deep sounds
+    # (velocity 29-38 on the fingers, a third of the nocturne's and Clair de Lune's notes are
+    # softer); the fingertip then pushes the key only just past its threshold. Each depth is
+    # measured, so the plan has its own strike calibration file (in cantabile_core/data).
+    soft_depths: Optional[Tuple[float, ...]] = None
+    calibration_file: Optional[str] = None
+    # Added in plan 5. steps: a strike held back (`strike_align`) is struck late, as soon as
+    # its fingertip is within `late_align` of the key's centre line, while at least this
+    # many steps of the note are left (a held-back note was otherwise silent: 34 of the
+    # nocturne's 117 strokes in plan 4). The alignment is a quarter of a white key: at
+    # `strike_align` (half a key) the late strikes sounded neighbours, and Clair de Lune
+    # with its labels hidden lost 0.09 Note F1.
+    late_strike: Optional[int] = None
+    late_align: Optional[float] = None
+    # Added in plan 5. m across the keys: a fingertip bound for a key further than this away
+    # that is below the black keys' tops first rises straight up to `hover_height` above
+    # them, then crosses. Sent across at once, a fingertip that has just let go of a white
+    # key jams against the black key beside it and stays there (the same finger's next
+    # note a tone lower, 0.1 s later, was never struck).
+    travel_lift: Optional[float] = None
 
     def fingerprint_text(self) -> str:
         """The settings as the residual fingerprint hashes them: each under its name in
@@ -139,6 +160,11 @@ PLANS: Dict[int, Plan] = {2: Plan(version=2)}
 PLANS[3] = Plan(version=3, slide_overshoot=0.3, lift_before_slide=0.015, slide_clearance=-0.005)
 # 4: plan 3, and a score without fingering is fingered for this hand (labelled scores play as in 3).
 PLANS[4] = dataclasses.replace(PLANS[3], version=4, finger_reach=0.015)
+# 5: plan 4, and the soft strikes (aimed shallower into the key, not only from lower), and a
+# held-back strike of a long note is struck late rather than never.
+PLANS[5] = dataclasses.replace(PLANS[4], version=5, soft_depths=(0.01, 0.0125, 0.015, 0.0175, 0.02, 0.0225),
+                               calibration_file="strike_calibration_5.json", late_strike=10, late_align=0.006,
+                               travel_lift=0.012)
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
 
@@ -160,12 +186,13 @@ class Stroke:
 @dataclass(frozen=True)
 class Strike:
     """How a stroke is to be struck: commanded velocity g_cmd, and the calibrated
-    (height, drive) expected to sound at it."""
+    (height, drive, depth) expected to sound at it."""
 
     stroke: Stroke
     target_velocity: int
     height: float
     drive: float
+    depth: Optional[float] = None  # m below the key top it is aimed; None: the plan's strike_depth
 
 
 def note_runs(active: np.ndarray) -> List[Tuple[int, int, int]]:
@@ -249,87 +276,101 @@ class StrikeCalibration:
     """Sensed MIDI velocity of a strike as a function of how it is driven, per finger:
     measured by `scripts/calibrate_strike.py`, inverted by interpolation.
 
-    A strike is (height, drive): the finger waits `height` m above its key's top, and in
-    the written onset's step its joint targets lead the IK solution (aimed `Plan.strike_depth`
-    into the key) by `drive` times the finger's tracking error, q_cmd = q + drive
-    (q - q_actual) (the other joints use `tracking_boost`). The height sets most of the
-    loudness (a finger resting on the key only pushes it down, softly; one falling from
-    a few centimetres hits it), the drive the rest. Only strikes that sounded in the
-    written onset's step are kept."""
+    A strike is (height, drive, depth): the finger waits `height` m above its key's top,
+    and in the written onset's step its joint targets lead the IK solution (aimed `depth`
+    into the key, `Plan.strike_depth` where the calibration names none) by `drive` times
+    the finger's tracking error, q_cmd = q + drive (q - q_actual) (the other joints use
+    `tracking_boost`). The height sets most of the loudness (a finger resting on the key
+    only pushes it down, softly; one falling from a few centimetres hits it), the drive
+    the rest; from resting on the key, a shallower depth pushes it softer still (plan 5).
+    Only strikes that sounded in the written onset's step are kept."""
 
     velocities: List[np.ndarray]  # per finger: (n,) measured velocities, increasing
     heights: List[np.ndarray]  # per finger: (n,) height of each
     drives: List[np.ndarray]  # per finger: (n,) drive of each
+    depths: List[np.ndarray]  # per finger: (n,) depth of each, NaN: the plan's strike_depth
     borrowed: Dict[int, int] = field(default_factory=dict)  # finger -> the finger whose curve it uses
 
     @classmethod
-    def default(cls) -> "StrikeCalibration":
-        if CALIBRATION_PATH.is_file():
-            return cls.load(CALIBRATION_PATH)
-        raise FileNotFoundError(f"no strike calibration at {CALIBRATION_PATH}; run scripts/calibrate_strike.py")
+    def default(cls, plan: Optional[Plan] = None) -> "StrikeCalibration":
+        path = calibration_path(plan)
+        if path.is_file():
+            return cls.load(path)
+        raise FileNotFoundError(f"no strike calibration at {path}; run scripts/calibrate_strike.py"
+                                + (f" --plan {plan.version}" if plan is not None and plan.calibration_file else ""))
 
     @classmethod
     def from_measurements(cls, rows: Sequence[dict]) -> "StrikeCalibration":
-        """rows: {finger, height, drive, velocity, offset}; keeps on-time strikes and, per
-        finger, the monotone envelope (each louder point needs a stronger strike)."""
+        """rows: {finger, height, drive, velocity, offset} and optionally depth; keeps
+        on-time strikes and, per finger, the monotone envelope (each louder point needs a
+        stronger strike: from higher, deeper, then harder)."""
         missing = [r for r in rows if not {"finger", "height", "drive", "velocity", "offset"} <= set(r)]
         if missing:
             raise ValueError(f"strike calibration row {missing[0]} lacks one of finger, height, drive, velocity, "
                              "offset (a calibration from an older controller?); run scripts/calibrate_strike.py")
-        velocities, heights, drives = [], [], []
+        curves = []
         borrowed = {}
         for finger in range(10):
-            mine = sorted(((r["height"], r["drive"], r["velocity"]) for r in rows
+            mine = sorted(((r["height"], r.get("depth", np.inf), r["drive"], r["velocity"]) for r in rows
                            if r["finger"] == finger and r["offset"] == 0 and r["velocity"] > 0),
-                          key=lambda x: (x[0], x[1]))  # from the lowest, softest strike
+                          key=lambda x: x[:3])  # from the lowest, shallowest, softest strike
             kept, loudest = [], 0
-            for height, drive, velocity in mine:
+            for height, depth, drive, velocity in mine:
                 if velocity > loudest:
-                    kept.append((velocity, height, drive))
+                    kept.append((velocity, height, drive, np.nan if depth == np.inf else depth))
                     loudest = velocity
-            if not kept:
-                velocities.append(None), heights.append(None), drives.append(None)
-                continue
-            v, h, d = (np.array(x, dtype=np.float64) for x in zip(*kept))
-            velocities.append(v), heights.append(h), drives.append(d)
+            curves.append(tuple(np.array(x, dtype=np.float64) for x in zip(*kept)) if kept else None)
         for finger in range(10):
-            if velocities[finger] is None:  # never sounded on time: use the nearest finger of its hand that did
+            if curves[finger] is None:  # never sounded on time: use the nearest finger of its hand that did
                 hand = range(5 * (finger // 5), 5 * (finger // 5) + 5)
-                donors = sorted((abs(f - finger), f) for f in hand if velocities[f] is not None)
+                donors = sorted((abs(f - finger), f) for f in hand if curves[f] is not None)
                 if not donors:
                     raise ValueError(f"no finger of hand {finger // 5} landed a strike on time; calibration failed")
-                donor = donors[0][1]
-                velocities[finger], heights[finger], drives[finger] = velocities[donor], heights[donor], drives[donor]
-                borrowed[finger] = donor
-        calibration = cls(velocities, heights, drives)
-        calibration.borrowed = borrowed
-        return calibration
+                curves[finger] = curves[donors[0][1]]
+                borrowed[finger] = donors[0][1]
+        velocities, heights, drives, depths = (list(x) for x in zip(*curves))
+        return cls(velocities, heights, drives, depths, borrowed)
 
     @classmethod
     def load(cls, path: Path) -> "StrikeCalibration":
         return cls.from_measurements(json.loads(Path(path).read_text())["measurements"])
 
-    def strike_for(self, finger: int, velocity: float) -> Tuple[float, float]:
-        """(height, drive) of the strike expected to sound at `velocity`."""
-        v, heights, drives = self.velocities[finger], self.heights[finger], self.drives[finger]
+    def strike_for(self, finger: int, velocity: float) -> Tuple[float, float, Optional[float]]:
+        """(height, drive, depth) of the strike expected to sound at `velocity`; depth None:
+        the plan's strike_depth. Between two strikes that differ in drive alone, or in depth
+        alone, that setting is interpolated; else the nearer strike is taken."""
+        v, heights, drives, depths = self.velocities[finger], self.heights[finger], self.drives[finger], self.depths[finger]
+
+        def strike(i, drive=None, depth=None):
+            d = depths[i] if depth is None else depth
+            return float(heights[i]), float(drives[i] if drive is None else drive), None if np.isnan(d) else float(d)
+
         i = int(np.searchsorted(v, velocity))
         if i == 0:
-            return float(heights[0]), float(drives[0])
+            return strike(0)
         if i == len(v):
-            return float(heights[-1]), float(drives[-1])
+            return strike(-1)
         lo, hi = i - 1, i
-        if heights[lo] == heights[hi]:
-            w = (velocity - v[lo]) / (v[hi] - v[lo])
-            return float(heights[lo]), float(drives[lo] + w * (drives[hi] - drives[lo]))
-        nearest = lo if velocity - v[lo] <= v[hi] - velocity else hi
-        return float(heights[nearest]), float(drives[nearest])
+        w = (velocity - v[lo]) / (v[hi] - v[lo])
+        same_depth = np.isnan(depths[lo]) and np.isnan(depths[hi]) or depths[lo] == depths[hi]
+        if heights[lo] == heights[hi] and same_depth:
+            return strike(lo, drive=drives[lo] + w * (drives[hi] - drives[lo]))
+        if heights[lo] == heights[hi] and drives[lo] == drives[hi] and not (np.isnan(depths[lo]) or np.isnan(depths[hi])):
+            return strike(lo, depth=depths[lo] + w * (depths[hi] - depths[lo]))
+        return strike(lo if velocity - v[lo] <= v[hi] - velocity else hi)
 
 
-CALIBRATION_PATH = Path(__file__).parent / "data" / "strike_calibration.json"
+CALIBRATION_PATH = Path(__file__).parent / "data" / "strike_calibration.json"  # plans 2-4's
 
 
-def calibration_hash(path: Optional[Path] = None) -> str:
-    path = Path(path if path is not None else CALIBRATION_PATH)
+def calibration_path(plan: Optional[Plan] = None) -> Path:
+    """The strike calibration file a plan plays with (`PLAN`'s when none is named)."""
+    plan = plan or PLAN
+    return CALIBRATION_PATH if plan.calibration_file is None else CALIBRATION_PATH.parent / plan.calibration_file
+
+
+def calibration_hash(path: Path) -> str:
+    path = Path(path)
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else "uncalibrated"
 
 
@@ -340,18 +381,19 @@ def _controller_hash(plan: Plan) -> str:
 def fingerprint(plan: Optional[Plan] = None) -> Dict[str, str]:
     """What defines the pianist a residual trains on: the strike calibration file and the
     controller's plan (a residual learnt on one is not valid on another)."""
-    return {"calibration": calibration_hash(), "controller": _controller_hash(plan or PLAN)}
+    plan = plan or PLAN
+    return {"calibration": calibration_hash(calibration_path(plan)), "controller": _controller_hash(plan)}
 
 
 def plan_of(saved: Dict[str, str]) -> Plan:
-    """The plan whose fingerprint a residual saved, under today's calibration; a
-    ValueError that names what differs when there is none."""
-    now = fingerprint()
+    """The plan whose fingerprint a residual saved, under that plan's calibration today;
+    a ValueError that names what differs when there is none."""
     kept = {_controller_hash(plan): plan for plan in PLANS.values()}
-    changed = [k for k in ("calibration", "controller")
-               if saved.get(k) != now[k] and not (k == "controller" and saved.get(k) in kept)]
+    plan = kept.get(saved.get("controller"))
+    now = fingerprint(plan)
+    changed = [k for k in ("calibration", "controller") if saved.get(k) != now[k]]
     if not changed:
-        return kept[saved["controller"]]
+        return plan
     raise ValueError(f"its kinematic base was built with another {' and '.join(changed)} "
                      f"(saved {[saved.get(k) for k in changed]}, now {[now.get(k) for k in changed]}; "
                      f"known plans {sorted(PLANS)})")
@@ -447,7 +489,7 @@ class KinematicPianist:
         self.env = env
         self.plan = plan or PLAN
         self.task = env.task
-        self.calibration = calibration or StrikeCalibration.default()
+        self.calibration = calibration or StrikeCalibration.default(self.plan)
         physics = env.physics
         self.model = physics.model.ptr
         self._data = mujoco.MjData(self.model)
@@ -495,6 +537,7 @@ class KinematicPianist:
         """Forgets the warm start and the strikes held back (call at the start of an episode)."""
         self._solution = [q.copy() for q in self._nominal]
         self._held_back: set = set()  # (finger, onset) of strokes not struck: the finger was off its key
+        self._struck_late: Dict[Tuple[int, int], int] = {}  # (finger, onset) -> the step a held-back stroke was struck
 
     @staticmethod
     def _nominal_posture(ik: "HandIK") -> np.ndarray:
@@ -527,6 +570,7 @@ class KinematicPianist:
             points.append(centre)
         self.key_points = np.array(points)  # press point on each key's top surface
         self.key_tops = np.array(tops)
+        self.keys_top = float(self.key_tops.max())  # the black keys' tops: what a fingertip clears to pass over the keys
         self.key_is_black = np.array(blacks)
 
     def _rest(self, physics) -> None:
@@ -679,10 +723,19 @@ class KinematicPianist:
         return self._strikes[key]
 
     def _finger_target(self, finger: int, t: int, intensity: float, tip: Optional[np.ndarray] = None):
-        current, upcoming, height, drive = None, None, self.plan.hover_height, np.nan
+        point, role, drive = self._finger_goal(finger, t, intensity, tip)
+        lift = self.plan.travel_lift
+        if (role != "press" and lift is not None and tip is not None and abs(tip[1] - point[1]) > lift
+                and tip[2] < self.keys_top):
+            point = np.array([tip[0], tip[1], self.keys_top + self.plan.hover_height])  # up first (`travel_lift`)
+        return point, role, drive
+
+    def _finger_goal(self, finger: int, t: int, intensity: float, tip: Optional[np.ndarray] = None):
+        current, upcoming, height, drive, depth = None, None, self.plan.hover_height, np.nan, self.plan.strike_depth
         strike = self.next_strike(finger, t, intensity)
         if strike is not None:
             height, drive = strike.height, strike.drive
+            depth = self.plan.strike_depth if strike.depth is None else strike.depth
             if strike.stroke.onset <= t:
                 current = strike.stroke
             else:
@@ -693,13 +746,20 @@ class KinematicPianist:
             if abs(tip[1] - self.key_points[current.key, 1]) > self.plan.strike_align:
                 self._held_back.add((finger, current.onset))
         if current is not None and (finger, current.onset) in self._held_back:
-            point = self.press_point(finger, current.key)  # wait over the key, silent, until the note is over
-            point[2] += max(height, self.plan.hover_height)
-            return point, "hover", np.nan
+            late = self.plan.late_strike
+            if (late is not None and tip is not None and current.release - t >= late
+                    and abs(tip[1] - self.key_points[current.key, 1]) <= self.plan.late_align):
+                self._held_back.discard((finger, current.onset))  # over its key now: strike it late
+                self._struck_late[(finger, current.onset)] = t
+            else:
+                point = self.press_point(finger, current.key)  # wait over the key, silent, until the note is over
+                point[2] += max(height, self.plan.hover_height)
+                return point, "hover", np.nan
         if current is not None:
+            struck = self._struck_late.get((finger, current.onset), current.onset)
             point = self.press_point(finger, current.key)
-            point[2] -= self.plan.strike_depth if t <= current.onset else self.plan.hold_depth
-            return point, "press", drive if t <= current.onset else np.nan
+            point[2] -= depth if t <= struck else self.plan.hold_depth
+            return point, "press", drive if t <= struck else np.nan
         if upcoming is not None and upcoming.onset - t <= self.plan.near_steps and not self._out_of_reach(upcoming, t):
             point = self.press_point(finger, upcoming.key)
             point[2] += height if upcoming.onset - t <= self.plan.settle_steps else max(height, self.plan.hover_height)
@@ -707,7 +767,7 @@ class KinematicPianist:
         point = self.rest_tips[finger].copy()
         point[1] += self.hand_shift(finger, t)
         point[0] = self.plan.rest_x
-        point[2] = self.key_tops.max() + self.plan.hover_height
+        point[2] = self.keys_top + self.plan.hover_height
         return point, "rest", np.nan
 
     # Acting.
@@ -739,7 +799,7 @@ class KinematicPianist:
             lift = self.plan.lift_before_slide
             if lift is not None:
                 free = [tips[5 * hand + f, 2] for f in range(5) if roles[5 * hand + f] != "press"]
-                if free and min(free) < self.key_tops.max() + self.plan.slide_clearance:
+                if free and min(free) < self.keys_top + self.plan.slide_clearance:
                     here = actual[ik.forearm_tx]  # lift first, then slide (`lift_before_slide`)
                     command[0] = here + np.clip(command[0] - here, -lift, lift)
             commands.append(command)

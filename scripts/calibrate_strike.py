@@ -5,10 +5,13 @@ a grid, a two-note song is played by the kinematic pianist: an anchor note at th
 song's trimmed start leaves the measured note a second of lead-in) and the measured
 note, a white key under that finger's place on the hand. The sensed MIDI velocity
 (Eq. 2) and the step the key crossed its threshold, relative to the written onset, are
-recorded. The result is written to cantabile_core/data/strike_calibration.json, which
-`kinematic.StrikeCalibration` inverts to choose a drive for a commanded velocity.
+recorded. A plan with soft strikes (`Plan.soft_depths`, plan 5) is also measured resting
+on the key (height 0, drive 1) at each of its shallower depths. The result is written to
+the plan's calibration file (`kinematic.calibration_path`: cantabile_core/data/
+strike_calibration.json for plans 2-4, strike_calibration_5.json for plan 5), which
+`kinematic.StrikeCalibration` inverts to choose a strike for a commanded velocity.
 
-    python scripts/calibrate_strike.py [--heights 0 0.005 ...] [--drives 0.5 1 ...] [--out PATH]
+    python scripts/calibrate_strike.py [--plan 5] [--heights 0 0.005 ...] [--drives 0.5 1 ...] [--out PATH]
 """
 
 import argparse
@@ -62,24 +65,25 @@ def rest_pitch(env: CantabileEnv, finger: int) -> int:
     return best + 21
 
 
-def one_strike(height: float, drive: float) -> kinematic.StrikeCalibration:
+def one_strike(height: float, drive: float, depth: float = np.nan) -> kinematic.StrikeCalibration:
     """A calibration that strikes every note the same way: the strike under measurement."""
-    return kinematic.StrikeCalibration([np.array([1.0])] * 10, [np.array([height])] * 10, [np.array([drive])] * 10)
+    return kinematic.StrikeCalibration([np.array([1.0])] * 10, [np.array([height])] * 10, [np.array([drive])] * 10,
+                                       [np.array([depth])] * 10)
 
 
 class Probe:
     """One finger's probe song, its environment and a pianist, reused for every strike."""
 
-    def __init__(self, finger: int, pitch: int):
+    def __init__(self, finger: int, pitch: int, plan: kinematic.Plan):
         self.env = CantabileEnv(probe_song(finger, pitch), TaskConfig(fingering="labels"))
         self.env.reset()
-        self.pianist = kinematic.KinematicPianist(self.env, calibration=one_strike(0.0, 1.0))
+        self.pianist = kinematic.KinematicPianist(self.env, calibration=one_strike(0.0, 1.0), plan=plan)
         self.key = pitch - 21
         self.stroke = [s for s in self.pianist.strokes if s.key == self.key][0]
 
-    def measure(self, height: float, drive: float):
+    def measure(self, height: float, drive: float, depth: float = np.nan):
         """(velocity, onset offset in steps) of one strike, or (0, None) if the key never sounded."""
-        self.pianist.calibration = one_strike(height, drive)
+        self.pianist.calibration = one_strike(height, drive, depth)
         self.pianist.forget_strikes()
         observation = self.env.reset()
         while True:
@@ -98,30 +102,40 @@ def main(argv=None) -> int:
     parser.add_argument("--heights", type=float, nargs="+", default=list(HEIGHTS))
     parser.add_argument("--drives", type=float, nargs="+", default=list(DRIVES))
     parser.add_argument("--fingers", type=int, nargs="+", default=list(range(10)))
-    parser.add_argument("--out", type=Path, default=kinematic.CALIBRATION_PATH)
+    parser.add_argument("--plan", type=int, default=kinematic.PLAN.version, choices=sorted(kinematic.PLANS),
+                        help="the controller plan to measure (default: the current one)")
+    parser.add_argument("--out", type=Path, help="default: the plan's calibration file")
     args = parser.parse_args(argv)
+    plan = kinematic.PLANS[args.plan]
+    out = args.out or kinematic.calibration_path(plan)
+    # (height, drive, depth): the grid, then the soft strikes from resting on the key
+    strikes = [(float(h), float(d), plan.strike_depth if plan.soft_depths else None)
+               for h in sorted(args.heights) for d in sorted(args.drives)]
+    strikes += [(0.0, 1.0, depth) for depth in (plan.soft_depths or ())]
     env = CantabileEnv(probe_song(0, 60), TaskConfig(fingering="labels"))
     env.reset()
     rows = []
     started = time.time()
     for finger in args.fingers:
         pitch = rest_pitch(env, finger)
-        probe = Probe(finger, pitch)
-        for height in sorted(args.heights):
-            for drive in sorted(args.drives):
-                velocity, offset = probe.measure(float(height), float(drive))
-                rows.append({"finger": finger, "pitch": pitch, "height": height, "drive": drive,
-                             "velocity": int(velocity), "offset": offset})
-                print(f"finger {finger} pitch {pitch} height {height:.3f} drive {drive:.2f}: velocity {velocity:3d} "
-                      f"onset offset {offset}", flush=True)
+        probe = Probe(finger, pitch, plan)
+        for height, drive, depth in strikes:
+            velocity, offset = probe.measure(height, drive, np.nan if depth is None else depth)
+            row = {"finger": finger, "pitch": pitch, "height": height, "drive": drive}
+            if depth is not None:
+                row["depth"] = depth
+            rows.append({**row, "velocity": int(velocity), "offset": offset})
+            print(f"finger {finger} pitch {pitch} height {height:.3f} drive {drive:.2f}"
+                  + (f" depth {depth:.4f}" if depth is not None else "")
+                  + f": velocity {velocity:3d} onset offset {offset}", flush=True)
     kinematic.StrikeCalibration.from_measurements(rows)  # refuses a calibration a finger cannot use
     data = {
         "about": "one strike per row, played by the kinematic pianist on a two-note probe song; "
                  "offset is the sensed onset's step minus the written one; written by scripts/calibrate_strike.py",
         "measurements": rows,
     }
-    atomic_write_bytes(args.out, (json.dumps(data, indent=0) + "\n").encode())
-    print(f"wrote {args.out} in {time.time() - started:.0f} s")
+    atomic_write_bytes(out, (json.dumps(data, indent=0) + "\n").encode())
+    print(f"wrote {out} in {time.time() - started:.0f} s")
     return 0
 
 

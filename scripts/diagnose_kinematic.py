@@ -19,7 +19,7 @@ in contact (MuJoCo contact distance below zero), which stops a hand short of its
 and how often a stroke sounds with its key within 1.5 cm across the keys of its finger's
 planned place on the hand and beyond it (the reach the planned fingering assumes).
 
-    python scripts/diagnose_kinematic.py [--songs twinkle nocturne clair_de_lune] [--fingering auto|labels|ot]
+    python scripts/diagnose_kinematic.py [--songs twinkle nocturne clair_de_lune] [--fingering auto|labels|ot] [--plan N]
 """
 
 import argparse
@@ -40,10 +40,10 @@ REACH = kinematic.PLAN.finger_reach  # m: the planned fingering's reach, whose h
 CREEP_VELOCITY = 5
 
 
-def diagnose(name: str, fingering: str = "auto") -> Dict[str, object]:
+def diagnose(name: str, fingering: str = "auto", plan: kinematic.Plan = None) -> Dict[str, object]:
     env, _ = rollout.build_policy("zero", songs.load(name))
     env.reset()
-    pianist = kinematic.KinematicPianist(env, fingering=fingering)
+    pianist = kinematic.KinematicPianist(env, fingering=fingering, plan=plan)
     model = env.physics.model
     forearms = {model.body("rh_shadow_hand/rh_forearm").id, model.body("lh_shadow_hand/lh_forearm").id}
     tips, slides, contact = [], [], []
@@ -146,10 +146,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--songs", nargs="+", default=list(songs.BUNDLED))
     parser.add_argument("--fingering", default="auto", choices=("auto", "labels", "ot"))
+    parser.add_argument("--plan", type=int, default=kinematic.PLAN.version, choices=sorted(kinematic.PLANS),
+                        help="the controller plan to diagnose (default: the current one)")
     args = parser.parse_args(argv)
     total = collections.Counter()
     for name in args.songs:
-        d = diagnose(name, args.fingering)
+        d = diagnose(name, args.fingering, kinematic.PLANS[args.plan])
         total += d["reach"]
         print(report(d), flush=True)
     if len(args.songs) > 1:

@@ -18,7 +18,7 @@ from cantabile_core.files import atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parents[1]
 ORDER = ("robopianist", "e2e", "residual_rp", "residual_e2e", "e2e_ir", "e2e_ot", "residual_kinematic")
-KINEMATIC_SWEEP_SONGS = ("clair_de_lune", "nocturne")  # the two songs: 11 rollouts each
+KINEMATIC_SWEEP_SONGS = ("twinkle", "clair_de_lune", "nocturne")  # 11 rollouts each
 FINGERING_BIN = 10_000  # steps per bin of the discovered-fingering reward curve
 
 

@@ -83,9 +83,24 @@ def test_calibration_inverts_to_the_nearest_measured_strike():
     cal = kinematic.StrikeCalibration.from_measurements(rows)
     # the early (offset -1) strike is dropped, and so is one softer than a lower strike before it
     assert list(cal.velocities[0]) == [10, 30, 40, 80]
-    assert cal.strike_for(0, 20) == (0.0, pytest.approx(1.5))  # between two strikes from one height
-    assert cal.strike_for(0, 65) == (0.03, 2.0)  # else the nearest
-    assert cal.strike_for(0, 5) == (0.0, 1.0) and cal.strike_for(0, 127) == (0.03, 2.0)
+    assert cal.strike_for(0, 20) == (0.0, pytest.approx(1.5), None)  # between two strikes from one height
+    assert cal.strike_for(0, 65) == (0.03, 2.0, None)  # else the nearest
+    assert cal.strike_for(0, 5) == (0.0, 1.0, None) and cal.strike_for(0, 127) == (0.03, 2.0, None)
+
+
+def test_a_soft_strike_is_aimed_shallower_into_the_key():
+    """Plan 5's calibration: resting on the key, the depth sets the softest strikes; it is
+    interpolated between two depths, and the strikes from higher keep the plan's depth."""
+    rows = [
+        {"finger": f, "height": height, "drive": 1.0, "depth": depth, "velocity": v, "offset": 0}
+        for f in range(10)
+        for height, depth, v in [(0.0, 0.01, 4), (0.0, 0.015, 16), (0.0, 0.02, 24), (0.0, 0.025, 36), (0.02, 0.025, 70)]
+    ]
+    cal = kinematic.StrikeCalibration.from_measurements(rows)
+    assert list(cal.velocities[3]) == [4, 16, 24, 36, 70]
+    assert cal.strike_for(3, 20) == (0.0, 1.0, pytest.approx(0.0175))
+    assert cal.strike_for(3, 36) == (0.0, 1.0, 0.025)
+    assert cal.strike_for(3, 68) == (0.02, 1.0, 0.025)
 
 
 def test_an_old_calibration_is_refused_with_the_fix():
@@ -219,10 +234,10 @@ def test_a_residual_on_the_kinematic_base_trains_and_refuses_a_changed_calibrati
             train.train(train.TrainConfig(song="twinkle", method="residual", base="kinematic", out=out, steps=600,
                                           concurrent=False, progress=False, compile="off"))
     changed = tmp_path / "calibration.json"
-    data = json.loads(kinematic.CALIBRATION_PATH.read_text())
+    data = json.loads(kinematic.calibration_path(kinematic.PLAN).read_text())
     data["measurements"][0]["velocity"] += 1  # one strike measured one step louder
     changed.write_text(json.dumps(data))
-    monkeypatch.setattr(kinematic, "CALIBRATION_PATH", changed)
+    monkeypatch.setattr(kinematic, "calibration_path", lambda plan=None: changed)
     with pytest.raises(evaluation.EvalError, match="calibration"):
         evaluation.checkpoint_rollout(songs.load("twinkle"), ckpt)
     with pytest.raises(train.TrainError, match="calibration"):
@@ -292,7 +307,7 @@ def test_a_hand_lifts_its_fingers_before_it_slides():
         free = [tips[f, 2] for f in range(5) if roles[f] != "press"]
         here = ik.coordinates(qpos)[ik.forearm_tx]
         command = action[ik.action_slice][ik.forearm_tx]
-        if free and min(free) < pianist.key_tops.max() + plan.slide_clearance:
+        if free and min(free) < pianist.keys_top + plan.slide_clearance:
             assert abs(command - here) <= plan.lift_before_slide + 1e-6, t
             held_back += abs(pianist.forearm_plan[0, min(t + 2, len(pianist.forearm_plan) - 1), 0] - here) > plan.lift_before_slide
         result = env.step(action)
@@ -301,3 +316,60 @@ def test_a_hand_lifts_its_fingers_before_it_slides():
             break
     assert held_back > 0  # the rule acted on this leap
     assert (30, 63) in [(step, key) for step, key, _, _ in env.task.performance.onsets]
+
+
+def onsets_on_plans_4_and_now(song, key):
+    """{plan version: [(step, velocity)] of the key's sounded onsets} in one rollout each."""
+    sounded = {}
+    for plan in (kinematic.PLANS[4], kinematic.PLAN):
+        env = CantabileEnv(song, TaskConfig())
+        env.reset()
+        rollout.rollout(env, kinematic.KinematicPianist(env, plan=plan))
+        sounded[plan.version] = [(step, v) for step, k, v, _ in env.task.performance.onsets if k == key]
+    return sounded
+
+
+def test_a_soft_note_sounds_softer_than_a_strike_from_resting_on_the_key():
+    """Plan 5's soft strikes: a note written at velocity 20 is aimed shallower into the key
+    and sounds near 20 on time; plan 4, which only strikes from higher or harder, sounds it
+    at its floor (29-38 for the fingers)."""
+    sounded = onsets_on_plans_4_and_now(tiny_song([(36, 0.0, 0.2, 50, 9), (72, 1.5, 1.9, 20, 1)]), 51)
+    assert sounded[4][0][0] == 30 and sounded[4][0][1] >= 29
+    assert sounded[kinematic.PLAN.version][0][0] == 30 and sounded[kinematic.PLAN.version][0][1] <= 27
+
+
+def test_a_finger_lifts_before_it_crosses_to_its_next_key():
+    """Plan 5's `travel_lift`: the right index lets go of D5 and must strike C5 0.1 s later.
+    Sent across at once it jams against C#5 and its note is held back (plan 4); lifted
+    first, it gets there."""
+    onsets = onsets_on_plans_4_and_now(tiny_song([(36, 0.0, 0.2, 50, 9), (74, 1.2, 1.4, 64, 1), (72, 1.5, 2.5, 30, 1)]), 51)
+    assert onsets[4] == []
+    assert onsets[kinematic.PLAN.version] and abs(onsets[kinematic.PLAN.version][0][0] - 30) <= 1
+
+
+def test_a_held_back_strike_of_a_long_note_is_struck_late_once_over_its_key():
+    """Plan 5's `late_strike`: off its key when the note is due, the finger waits; once over
+    it, with enough of the note left, it strikes; with too little left it stays silent."""
+    song = tiny_song([(36, 0.0, 0.2, 50, 9), (72, 1.5, 2.5, 64, 1)])  # C5 (key 51), 20 steps
+    env = CantabileEnv(song, TaskConfig())
+    env.reset()
+    pianist = kinematic.KinematicPianist(env)
+    plan = pianist.plan
+    key_y = pianist.key_points[51, 1]
+    tips = np.tile(pianist.key_points[51], (10, 1))
+    tips[1, 1] = key_y + 2 * plan.strike_align  # off the key at the onset (step 30)
+    _, roles, drives = pianist.fingertip_targets(30, 1.0, tips)
+    assert roles[1] == "hover" and np.isnan(drives[1])  # held back
+    tips[1, 1] = key_y + 2 * plan.late_align
+    assert pianist.fingertip_targets(33, 1.0, tips)[1][1] == "hover"  # not over it yet
+    tips[1, 1] = key_y + 0.5 * plan.late_align
+    _, roles, drives = pianist.fingertip_targets(34, 1.0, tips)
+    assert roles[1] == "press" and not np.isnan(drives[1])  # struck late, at its calibrated drive
+    _, roles, drives = pianist.fingertip_targets(35, 1.0, tips)
+    assert roles[1] == "press" and np.isnan(drives[1])  # then held
+    pianist.reset()
+    tips[1, 1] = key_y + 2 * plan.strike_align
+    pianist.fingertip_targets(30, 1.0, tips)
+    tips[1, 1] = key_y
+    release = 50
+    assert pianist.fingertip_targets(release - plan.late_strike + 1, 1.0, tips)[1][1] == "hover"  # too late now
