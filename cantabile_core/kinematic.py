@@ -144,6 +144,11 @@ class Plan:
     # key jams against the black key beside it and stays there (the same finger's next
     # note a tone lower, 0.1 s later, was never struck).
     travel_lift: Optional[float] = None
+    # Added in plan 6. steps: for the first this many steps of an episode no joint gets the
+    # `tracking_boost`. The hands start 8 cm above the keys (the reset pose), and boosted
+    # down to hover the fingertips overshoot into the keys under them: 4-6 keys sounded
+    # at step 1 of every bundled song that no note asks for.
+    start_steps: Optional[int] = None
 
     def fingerprint_text(self) -> str:
         """The settings as the residual fingerprint hashes them: each under its name in
@@ -165,6 +170,10 @@ PLANS[4] = dataclasses.replace(PLANS[3], version=4, finger_reach=0.015)
 PLANS[5] = dataclasses.replace(PLANS[4], version=5, soft_depths=(0.01, 0.0125, 0.015, 0.0175, 0.02, 0.0225),
                                calibration_file="strike_calibration_5.json", late_strike=10, late_align=0.006,
                                travel_lift=0.012)
+# 6: plan 5, and the hands come down from the reset pose unboosted (`start_steps`). That
+# changes where the hand is when the probe's note comes, and half the probe's strikes sound
+# differently (2.2 apart on average, up to 25), so plan 6 is measured on its own.
+PLANS[6] = dataclasses.replace(PLANS[5], version=6, start_steps=2, calibration_file="strike_calibration_6.json")
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
 
@@ -820,7 +829,8 @@ class KinematicPianist:
         for hand, ik in enumerate(self.ik):
             q = ik.coordinates(data.qpos)
             self._solution[hand] = q.copy()
-            boost = np.full(ik.n, self.plan.tracking_boost)
+            starting = self.plan.start_steps is not None and t < self.plan.start_steps
+            boost = np.full(ik.n, 0.0 if starting else self.plan.tracking_boost)
             for finger in range(5):
                 drive = drives[5 * hand + finger]
                 if not np.isnan(drive):  # striking: the calibrated boost sets how fast it goes down

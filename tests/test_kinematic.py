@@ -318,14 +318,14 @@ def test_a_hand_lifts_its_fingers_before_it_slides():
     assert (30, 63) in [(step, key) for step, key, _, _ in env.task.performance.onsets]
 
 
-def onsets_on_plans_4_and_now(song, key):
+def onsets_on_plans(song, key, versions=(4, kinematic.PLAN.version)):
     """{plan version: [(step, velocity)] of the key's sounded onsets} in one rollout each."""
     sounded = {}
-    for plan in (kinematic.PLANS[4], kinematic.PLAN):
+    for version in versions:
         env = CantabileEnv(song, TaskConfig())
         env.reset()
-        rollout.rollout(env, kinematic.KinematicPianist(env, plan=plan))
-        sounded[plan.version] = [(step, v) for step, k, v, _ in env.task.performance.onsets if k == key]
+        rollout.rollout(env, kinematic.KinematicPianist(env, plan=kinematic.PLANS[version]))
+        sounded[version] = [(step, v) for step, k, v, _ in env.task.performance.onsets if k == key]
     return sounded
 
 
@@ -333,7 +333,7 @@ def test_a_soft_note_sounds_softer_than_a_strike_from_resting_on_the_key():
     """Plan 5's soft strikes: a note written at velocity 20 is aimed shallower into the key
     and sounds near 20 on time; plan 4, which only strikes from higher or harder, sounds it
     at its floor (29-38 for the fingers)."""
-    sounded = onsets_on_plans_4_and_now(tiny_song([(36, 0.0, 0.2, 50, 9), (72, 1.5, 1.9, 20, 1)]), 51)
+    sounded = onsets_on_plans(tiny_song([(36, 0.0, 0.2, 50, 9), (72, 1.5, 1.9, 20, 1)]), 51)
     assert sounded[4][0][0] == 30 and sounded[4][0][1] >= 29
     assert sounded[kinematic.PLAN.version][0][0] == 30 and sounded[kinematic.PLAN.version][0][1] <= 27
 
@@ -341,10 +341,13 @@ def test_a_soft_note_sounds_softer_than_a_strike_from_resting_on_the_key():
 def test_a_finger_lifts_before_it_crosses_to_its_next_key():
     """Plan 5's `travel_lift`: the right index lets go of D5 and must strike C5 0.1 s later.
     Sent across at once it jams against C#5 and its note is held back (plan 4); lifted
-    first, it gets there."""
-    onsets = onsets_on_plans_4_and_now(tiny_song([(36, 0.0, 0.2, 50, 9), (74, 1.2, 1.4, 64, 1), (72, 1.5, 2.5, 30, 1)]), 51)
+    first, it gets there (plan 5 a step late; plan 6, which came down from the reset pose
+    unboosted and so is elsewhere when the passage starts, two)."""
+    song = tiny_song([(36, 0.0, 0.2, 50, 9), (74, 1.2, 1.4, 64, 1), (72, 1.5, 2.5, 30, 1)])
+    onsets = onsets_on_plans(song, 51, versions=(4, 5, kinematic.PLAN.version))
     assert onsets[4] == []
-    assert onsets[kinematic.PLAN.version] and abs(onsets[kinematic.PLAN.version][0][0] - 30) <= 1
+    assert onsets[5] and abs(onsets[5][0][0] - 30) <= 1
+    assert onsets[kinematic.PLAN.version] and abs(onsets[kinematic.PLAN.version][0][0] - 30) <= 2
 
 
 def test_a_held_back_strike_of_a_long_note_is_struck_late_once_over_its_key():
@@ -373,3 +376,20 @@ def test_a_held_back_strike_of_a_long_note_is_struck_late_once_over_its_key():
     tips[1, 1] = key_y
     release = 50
     assert pianist.fingertip_targets(release - plan.late_strike + 1, 1.0, tips)[1][1] == "hover"  # too late now
+
+
+def test_the_hands_come_down_from_the_reset_pose_without_striking_the_keys_under_them():
+    """Plan 6's `start_steps`: the fingertips start 8 cm above the keys. Boosted down to
+    hover (plan 5), they overshoot and sound keys that no note asks for at step 1; unboosted
+    for the first steps, only the written first note sounds."""
+    song = tiny_song([(36, 0.0, 0.2, 50, 9), (72, 1.5, 1.9, 64, 1)])
+    unwritten = {}
+    for plan in (kinematic.PLANS[5], kinematic.PLAN):
+        env = CantabileEnv(song, TaskConfig())
+        env.reset()
+        pianist = kinematic.KinematicPianist(env, plan=plan)
+        for _ in range(6):
+            env.step(pianist(None))
+        unwritten[plan.version] = [(step, k) for step, k, _, _ in env.task.performance.onsets if k != 15]
+    assert len(unwritten[5]) >= 3
+    assert unwritten[kinematic.PLAN.version] == []

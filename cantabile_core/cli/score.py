@@ -10,7 +10,8 @@ from cantabile_core import metrics
 from cantabile_core.cli.args import UsageError, info_table, load_song, positive_number, print_metrics
 
 # rollout.UNTRAINED_POLICIES' names, without importing the simulator for --help (a test checks they agree)
-UNTRAINED_POLICY_NAMES = ("zero", "random", "kinematic", "kinematic_plan2", "kinematic_plan3", "kinematic_plan4")
+UNTRAINED_POLICY_NAMES = ("zero", "random", "kinematic", "kinematic_plan2", "kinematic_plan3", "kinematic_plan4",
+                          "kinematic_plan5")
 
 
 def cmd_songs(args) -> int:
