@@ -19,6 +19,7 @@ per step, ratios against the baseline, and the CPU model.
 """
 
 import argparse
+import importlib.util
 import platform
 import time
 
@@ -129,6 +130,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--no-mink", action="store_true", help="skip the mink comparison")
     args = parser.parse_args()
+    if not args.no_mink and importlib.util.find_spec("mink") is None:
+        parser.error("mink is not installed: `pip install -e '.[bench]'` (in this checkout) adds it, or pass --no-mink")
     song = songs.load(args.song)
     env, pianist = rollout.build_policy("kinematic", song)
     zero = rollout.zero_policy(env)

@@ -28,6 +28,14 @@ def cpu_info(path: str = "/proc/cpuinfo") -> Dict[str, object]:
     return info
 
 
+def arithmetic_kind() -> Dict[str, object]:
+    """What decides a trained policy's rollout to the last bit on this CPU: its model and the
+    kernels torch dispatches to on it (AVX2, AVX512, ...). MuJoCo and NumPy roll out alike on
+    any x86 CPU seen here; torch's float32 matmuls round differently between kernels, and
+    the contact dynamics amplify the last bit into other notes."""
+    return {"cpu_model": cpu_info()["model"], "torch_kernels": torch.backends.cpu.get_cpu_capability()}
+
+
 def native_bf16(device: torch.device, cpuinfo: str = "/proc/cpuinfo") -> bool:
     """Whether bf16 matmuls run natively on `device`: a CUDA device that supports them, or
     a CPU with AMX or AVX512-BF16. Elsewhere autocast emulates bf16 and costs more than
