@@ -130,7 +130,7 @@ def _unroll(chain) -> List[tuple]:
 
 
 def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarray, hand: HandModel,
-              beam: int = BEAM, written: Optional[Sequence[int]] = None, rewrite: float = 0.0) -> List[Optional[int]]:
+              beam: int = BEAM) -> List[Optional[int]]:
     """The finger (0-4) that plays each of one hand's notes, or None for a note the hand
     leaves out, losing the fewest frames (the cost above). Fingers keep their order
     across the keys, the keys still held included (no finger crosses another), a finger
@@ -166,8 +166,6 @@ def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarra
                         here = sum(y[i] - offsets[f] for i, f in sounding) / len(sounding)
                         far = sum(frames[i] for i, f in pairs if abs(y[i] - offsets[f] - here) > hand.reach)
                         c = cost + left_out + MISS_FRACTION * far + MOVE * abs(here - place)
-                        if written is not None:
-                            c += rewrite * sum(frames[i] for i, f in pairs if f != written[i])
                         key = (round(here, 3), tuple(sorted(sounding)))
                         if key not in expanded or expanded[key][0] > c:
                             expanded[key] = (c, here, sounding, (pairs, played))
