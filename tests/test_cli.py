@@ -147,3 +147,22 @@ def test_eval_of_a_labelled_policy_on_a_song_without_labels(tmp_path):
     r = cantabile("eval", "--song", melody, "--checkpoints", "checkpoints/nocturne/e2e")
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert "checkpoints/nocturne/e2e cannot play melody" in r.stderr and "carries no fingering" in r.stderr
+
+
+def test_intensity_sweep_of_the_kinematic_pianist_is_the_one_results_reports():
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "RESULTS.md").read_text()
+    reported = json.loads(re.search(r"<!-- results-json\n(.*)\n-->", text, re.S).group(1))
+    expected = next(s for s in reported["songs"]["twinkle"]["sweeps"] if s["checkpoint"] == "kinematic")
+    out = cantabile("intensity-sweep", "--song", "twinkle", "--policy", "kinematic", "--json", check=True)
+    sweep = json.loads(out.stdout)
+    assert sweep["rows"] == expected["rows"] and sweep["slope"] == expected["slope"]
+
+
+def test_intensity_sweep_takes_a_checkpoint_or_a_policy_not_both(tmp_path):
+    both = cantabile("intensity-sweep", "--song", "twinkle", "--policy", "kinematic", "--checkpoint", tmp_path)
+    assert both.returncode == 2 and "not allowed with argument" in both.stderr
+    neither = cantabile("intensity-sweep", "--song", "twinkle")
+    assert neither.returncode == 2 and "one of the arguments --checkpoint --policy is required" in neither.stderr

@@ -283,9 +283,9 @@ def test_the_earlier_plan_plays_as_its_own_policy():
 
 
 def test_the_command_line_offers_every_policy_that_needs_no_training():
-    from cantabile_core.cli import score
+    from cantabile_core.cli import args
 
-    assert score.UNTRAINED_POLICY_NAMES == tuple(rollout.UNTRAINED_POLICIES)
+    assert args.UNTRAINED_POLICY_NAMES == tuple(rollout.UNTRAINED_POLICIES)
 
 
 def test_a_hand_lifts_its_fingers_before_it_slides():

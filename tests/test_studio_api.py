@@ -351,15 +351,15 @@ def test_video_export_input_is_checked(client):
 
 
 def test_the_live_performance_shows_every_strike_the_rollout_records():
-    # Twinkle at c = 1.3 strikes one key twice within a control step (a bounce): the
+    # Twinkle at c = 1.2 strikes one key twice within a control step (a bounce): the
     # studio's roll lists both, as the performance (and so the MIDI export) does.
     song = songs.load("twinkle")
-    env, play = rollout.build_policy("kinematic", song, 1.3)
+    env, play = rollout.build_policy("kinematic", song, 1.2)
     recorded = [(step, key, velocity) for step, key, velocity, _ in rollout.rollout(env, play).performance.onsets]
     assert max(collections.Counter((s, k) for s, k, _ in recorded).values()) > 1  # the case under test
     session = LiveSession(song, Library(Path(tempfile.mkdtemp()), None).default_policy("twinkle"), None, playing=False)
     try:
-        session.set_intensity(1.3)
+        session.set_intensity(1.2)
         session.restart()
         session.set_playing(False)  # the rest is stepped here (a step the loop took is recorded the same)
         while not session.finished:

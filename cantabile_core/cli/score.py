@@ -7,11 +7,9 @@ from pathlib import Path
 
 from cantabile_core import constants as C
 from cantabile_core import metrics
-from cantabile_core.cli.args import UsageError, info_table, load_song, positive_number, print_metrics
+from cantabile_core.cli.args import (UNTRAINED_POLICY_NAMES, UsageError, info_table, load_song, positive_number,
+                                     print_metrics)
 
-# rollout.UNTRAINED_POLICIES' names, without importing the simulator for --help (a test checks they agree)
-UNTRAINED_POLICY_NAMES = ("zero", "random", "kinematic", "kinematic_plan2", "kinematic_plan3", "kinematic_plan4",
-                          "kinematic_plan5")
 
 
 def cmd_songs(args) -> int:

@@ -4,7 +4,7 @@ import json
 from pathlib import Path
 
 from cantabile_core import constants as C
-from cantabile_core.cli.args import UsageError, load_song, positive_number
+from cantabile_core.cli.args import UNTRAINED_POLICY_NAMES, UsageError, load_song, positive_number
 from cantabile_core.protocols import METHODS, PROTOCOLS
 
 
@@ -51,7 +51,10 @@ def add_commands(sub) -> None:
 
     p = sub.add_parser("intensity-sweep", help="commanded vs achieved intensity, c from 0.5 to 1.5")
     p.add_argument("--song", required=True)
-    p.add_argument("--checkpoint", type=Path, required=True)
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", type=Path)
+    source.add_argument("--policy", choices=[n for n in UNTRAINED_POLICY_NAMES if n.startswith("kinematic")],
+                        help="a policy that needs no checkpoint: the kinematic pianist, or an earlier plan of it")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_intensity_sweep)
 
@@ -101,7 +104,7 @@ def cmd_intensity_sweep(args) -> int:
 
     song = load_song(args.song)
     try:
-        sweep = evaluation.intensity_sweep(song, args.checkpoint)
+        sweep = evaluation.intensity_sweep(song, args.policy or args.checkpoint)
     except evaluation.EvalError as error:
         raise UsageError(str(error)) from None
     if args.json:
