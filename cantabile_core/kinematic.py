@@ -826,10 +826,10 @@ class KinematicPianist:
                 sl = slice(5 * hand, 5 * hand + 5)
                 dq = ik.step(self.model, data, targets[sl], weights[sl], *postures[hand])
                 ik.apply(data.qpos, dq)
+        starting = self.plan.start_steps is not None and t < self.plan.start_steps
         for hand, ik in enumerate(self.ik):
             q = ik.coordinates(data.qpos)
             self._solution[hand] = q.copy()
-            starting = self.plan.start_steps is not None and t < self.plan.start_steps
             boost = np.full(ik.n, 0.0 if starting else self.plan.tracking_boost)
             for finger in range(5):
                 drive = drives[5 * hand + finger]

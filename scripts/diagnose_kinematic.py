@@ -25,7 +25,7 @@ planned place on the hand and beyond it (the reach the planned fingering assumes
 import argparse
 import collections
 import sys
-from typing import Dict
+from typing import Dict, Optional
 
 import numpy as np
 
@@ -40,7 +40,7 @@ REACH = kinematic.PLAN.finger_reach  # m: the planned fingering's reach, whose h
 CREEP_VELOCITY = 5
 
 
-def diagnose(name: str, fingering: str = "auto", plan: kinematic.Plan = None) -> Dict[str, object]:
+def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] = None) -> Dict[str, object]:
     env, _ = rollout.build_policy("zero", songs.load(name))
     env.reset()
     pianist = kinematic.KinematicPianist(env, fingering=fingering, plan=plan)

@@ -1,3 +1,5 @@
+import json
+import re
 import sys
 from pathlib import Path
 
@@ -31,6 +33,14 @@ def artifacts_dir() -> Path:
     path = ROOT / "test-artifacts"
     path.mkdir(exist_ok=True)
     return path
+
+
+def embedded() -> dict:
+    """The numbers RESULTS.md embeds (written by scripts/results.py)."""
+    text = (ROOT / "RESULTS.md").read_text()
+    match = re.search(r"<!-- results-json\n(.*)\n-->", text, re.S)
+    assert match, "RESULTS.md lost its embedded numbers; run python scripts/results.py"
+    return json.loads(match.group(1))
 
 
 def tiny_song(notes, name="tiny", fingering=True):

@@ -150,12 +150,9 @@ def test_eval_of_a_labelled_policy_on_a_song_without_labels(tmp_path):
 
 
 def test_intensity_sweep_of_the_kinematic_pianist_is_the_one_results_reports():
-    import re
-    from pathlib import Path
+    from conftest import embedded
 
-    text = (Path(__file__).resolve().parents[1] / "RESULTS.md").read_text()
-    reported = json.loads(re.search(r"<!-- results-json\n(.*)\n-->", text, re.S).group(1))
-    expected = next(s for s in reported["songs"]["twinkle"]["sweeps"] if s["checkpoint"] == "kinematic")
+    expected = next(s for s in embedded()["songs"]["twinkle"]["sweeps"] if s["checkpoint"] == "kinematic")
     out = cantabile("intensity-sweep", "--song", "twinkle", "--policy", "kinematic", "--json", check=True)
     sweep = json.loads(out.stdout)
     assert sweep["rows"] == expected["rows"] and sweep["slope"] == expected["slope"]

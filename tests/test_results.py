@@ -2,7 +2,6 @@
 
 import json
 import math
-import re
 from pathlib import Path
 
 import pytest
@@ -10,17 +9,11 @@ import pytest
 from cantabile_core import checkpoints, evaluation, songs
 from cantabile_core import constants as C
 from cantabile_core.rl import hardware
+from conftest import embedded
 
 pytestmark = pytest.mark.slow  # see pyproject.toml: `make test` leaves these out
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def embedded():
-    text = (ROOT / "RESULTS.md").read_text()
-    match = re.search(r"<!-- results-json\n(.*)\n-->", text, re.S)
-    assert match, "RESULTS.md lost its embedded numbers; run python scripts/results.py"
-    return json.loads(match.group(1))
 
 
 def same(a, b):
@@ -51,7 +44,7 @@ def test_eval_reproduces_results_exactly(song_name):
     pianist's rows exactly (no torch in them) and a trained policy's Note F1 within 0.05
     (its matmuls round otherwise, and the rollout diverges from there)."""
     data = embedded()
-    exact_everywhere = same_arithmetic(data)
+    same_cpu = same_arithmetic(data)
     block = data["songs"][song_name]
     song = songs.load(song_name)
     for expected in block["rows"]:
@@ -59,7 +52,7 @@ def test_eval_reproduces_results_exactly(song_name):
             row = evaluation.evaluate_untrained(song, expected["policy"], expected["fingering"], taus=C.TAU_TABLE)
         else:
             row = evaluation.evaluate_one(song, ROOT / expected["checkpoint"], taus=C.TAU_TABLE)
-            if not exact_everywhere:
+            if not same_cpu:
                 assert row["steps"] == expected["steps"] and row["train_steps"] == expected["train_steps"]
                 assert abs(row["note_f1"] - expected["note_f1"]) <= 0.05, (expected["checkpoint"], row["note_f1"])
                 continue
@@ -69,7 +62,7 @@ def test_eval_reproduces_results_exactly(song_name):
         for tau in C.TAU_TABLE:
             assert same(row[f"velocity_f1@{tau:g}"], expected[f"velocity_f1@{tau:g}"])
     for sweep in block["sweeps"]:  # three of the eleven levels (ends and middle), to keep the suite's time
-        if sweep["checkpoint"] != "kinematic" and not exact_everywhere:
+        if sweep["checkpoint"] != "kinematic" and not same_cpu:
             continue  # a trained policy's sweep: reproducible on the CPU that wrote it
         levels = [r["commanded"] for r in sweep["rows"]][::5]
         source = "kinematic" if sweep["checkpoint"] == "kinematic" else ROOT / sweep["checkpoint"]
