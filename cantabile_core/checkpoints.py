@@ -54,13 +54,13 @@ def kinematic_base_config(song_name: str) -> dict:
             "plan": kinematic.PLAN.version, "kinematic": kinematic.fingerprint()}
 
 
-def kinematic_plan(base: dict) -> "kinematic.Plan":
-    """The plan a residual's kinematic base was built with; refuses one that no known
-    plan or another strike calibration built."""
+def kinematic_plan(base: dict, remedy: str = "retrain the residual on the current kinematic pianist") -> "kinematic.Plan":
+    """The plan a residual's kinematic base (or a rehearsal) was built with; refuses one
+    that no known plan or another strike calibration built."""
     try:
         return kinematic.plan_of(base.get("kinematic", {}))
     except ValueError as error:
-        raise CheckpointError(f"{error}; retrain the residual on the current kinematic pianist") from None
+        raise CheckpointError(f"{error}; {remedy}") from None
 
 
 def kinematic_base(env, base: Optional[dict] = None):
@@ -69,6 +69,31 @@ def kinematic_base(env, base: Optional[dict] = None):
     env.reset()
     plan = kinematic_plan(base) if base is not None else kinematic.PLAN
     return kinematic.KinematicPianist(env, plan=plan)
+
+
+# A rehearsal (`rehearsal.py`) is a checkpoint too: the kinematic pianist on the plan its
+# config records, with the velocity corrections its tensors hold.
+REHEARSAL_TENSORS = ("rehearsal.intensities", "rehearsal.strokes", "rehearsal.offsets")
+
+
+def rehearsal_tensors(rehearsal: "kinematic.Rehearsal") -> Dict[str, torch.Tensor]:
+    arrays = (rehearsal.intensities, rehearsal.strokes, rehearsal.offsets)
+    return {name: torch.as_tensor(np.asarray(a)) for name, a in zip(REHEARSAL_TENSORS, arrays)}
+
+
+def rehearsed_pianist(env, config: dict, tensors: Dict[str, torch.Tensor]):
+    """The kinematic pianist a rehearsal checkpoint describes, for `env`."""
+    missing = [name for name in REHEARSAL_TENSORS if name not in tensors]
+    if missing:
+        raise CheckpointError(f"a rehearsal checkpoint lacks the tensors {', '.join(missing)}")
+    plan = kinematic_plan(config["rehearsal"]["base"], "rehearse the song again (cantabile rehearse)")
+    env.reset()
+    try:
+        rehearsal = kinematic.Rehearsal(*(tensors[name].numpy() for name in REHEARSAL_TENSORS))
+        return kinematic.KinematicPianist(env, plan=plan, rehearsal=rehearsal)
+    except ValueError as error:
+        raise CheckpointError(f"this rehearsal cannot play {env.song.name!r}: {error}; rehearse it again "
+                              "(cantabile rehearse)") from None
 
 
 @dataclass
@@ -199,6 +224,8 @@ def load_policy(source: Union[Path, Checkpoint], env) -> Callable[[np.ndarray], 
 
 def policy_from(config: dict, tensors: Dict[str, torch.Tensor], env) -> Callable[[np.ndarray], np.ndarray]:
     """The deterministic policy that a checkpoint config and its tensors describe."""
+    if config.get("rehearsal"):
+        return rehearsed_pianist(env, config, tensors)
     if config.get("residual"):
         res = config["residual"]
         if res["base"]["method"] == KINEMATIC_BASE:

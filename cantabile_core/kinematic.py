@@ -204,6 +204,44 @@ class Strike:
     depth: Optional[float] = None  # m below the key top it is aimed; None: the plan's strike_depth
 
 
+@dataclass(frozen=True, eq=False)
+class Rehearsal:
+    """What rehearsing a song taught the pianist (`cantabile_core/rehearsal.py`): per
+    stroke, how far from the commanded velocity g_cmd to aim its strike so that it sounds
+    at g_cmd, at each intensity rehearsed. In the song, a strike does not start from the
+    calibration probe's state (the hand is moving, the finger has not reached its height,
+    neighbours hold keys), and the probe's velocity comes out 15-22 off (sd); the error is
+    the finger's context, so it repeats from one performance to the next and a correction
+    learnt by playing the song carries over. Between two rehearsed intensities the
+    correction is interpolated, beyond them the nearest one's is used."""
+
+    intensities: np.ndarray  # (k,) increasing
+    strokes: np.ndarray  # (n, 3) int: finger, onset, key of each stroke rehearsed
+    offsets: np.ndarray  # (k, n): aim - g_cmd, in MIDI velocity
+
+    def __post_init__(self):
+        k, n = len(self.intensities), len(self.strokes)
+        if self.offsets.shape != (k, n) or (k > 1 and np.any(np.diff(self.intensities) <= 0)):
+            raise ValueError(f"a rehearsal needs increasing intensities and offsets of shape ({k}, {n}); "
+                             f"got intensities {list(self.intensities)} and offsets {self.offsets.shape}")
+        object.__setattr__(self, "_index", {tuple(int(x) for x in row): i for i, row in enumerate(self.strokes)})
+
+    def offset(self, stroke: "Stroke", intensity: float) -> float:
+        i = self._index.get((stroke.finger, stroke.onset, stroke.key))
+        if i is None:
+            return 0.0
+        return float(np.interp(intensity, self.intensities, self.offsets[:, i]))
+
+    def check(self, strokes: Sequence["Stroke"]) -> None:
+        """A ValueError unless it was rehearsed on exactly these strokes (the same score
+        and fingering)."""
+        mine = {(s.finger, s.onset, s.key) for s in strokes}
+        if mine != set(self._index):
+            raise ValueError(f"it was rehearsed on other strokes ({len(self._index)} strokes, "
+                             f"{len(set(self._index) - mine)} of them not in this score's {len(mine)}: "
+                             "another score or fingering)")
+
+
 def note_runs(active: np.ndarray) -> List[Tuple[int, int, int]]:
     """(key, onset, release) for every run of consecutive active steps: the written notes."""
     runs = []
@@ -494,7 +532,7 @@ class KinematicPianist:
     not needed (the score is the plan)."""
 
     def __init__(self, env, calibration: Optional[StrikeCalibration] = None, fingering: str = "auto",
-                 plan: Optional[Plan] = None):
+                 plan: Optional[Plan] = None, rehearsal: Optional[Rehearsal] = None):
         self.env = env
         self.plan = plan or PLAN
         self.task = env.task
@@ -519,6 +557,9 @@ class KinematicPianist:
         else:
             self.strokes = strokes_discovered(targets, self.key_points, self.press_offsets)
         self.fingering_mode = mode
+        if rehearsal is not None:
+            rehearsal.check(self.strokes)
+        self.rehearsal = rehearsal
         self._by_finger: List[List[Stroke]] = [[s for s in self.strokes if s.finger == f] for f in range(10)]
         self._lift_steps = [[s.release - self.plan.release_lead for s in mine] for mine in self._by_finger]
         self._strikes: Dict[Tuple[int, int, float], Strike] = {}
@@ -720,7 +761,8 @@ class KinematicPianist:
 
     def next_strike(self, finger: int, t: int, intensity: float) -> Optional["Strike"]:
         """The finger's stroke sounding or due at step t (not yet released), with the
-        strike chosen for it at intensity c; None when the finger has nothing left."""
+        strike chosen for it at intensity c (aimed off g_cmd by what rehearsal taught,
+        if it rehearsed); None when the finger has nothing left."""
         strokes = self._by_finger[finger]
         i = bisect.bisect_right(self._lift_steps[finger], t)  # the first stroke not yet lifted off
         if i == len(strokes):
@@ -728,7 +770,8 @@ class KinematicPianist:
         key = (finger, i, intensity)
         if key not in self._strikes:
             g = int(command_velocity([strokes[i].velocity], intensity)[0])
-            self._strikes[key] = Strike(strokes[i], g, *self.calibration.strike_for(finger, g))
+            aim = g if self.rehearsal is None else float(np.clip(g + self.rehearsal.offset(strokes[i], intensity), 1, 127))
+            self._strikes[key] = Strike(strokes[i], g, *self.calibration.strike_for(finger, aim))
         return self._strikes[key]
 
     def _finger_target(self, finger: int, t: int, intensity: float, tip: Optional[np.ndarray] = None):

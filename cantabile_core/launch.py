@@ -37,6 +37,15 @@ def train_command(song: str, method: str, out: Path, *, steps: Optional[int] = N
     return cmd
 
 
+def rehearse_command(song: str, out: Path, *, iterations: Optional[int] = None) -> List[str]:
+    """The `cantabile rehearse` command line for one rehearsal, as the current interpreter
+    runs it: a line per performance in its log."""
+    cmd = [sys.executable, "-m", "cantabile_core.cli", "rehearse", "--song", str(song)]
+    if iterations is not None:
+        cmd += ["--iterations", str(iterations)]
+    return cmd + ["--out", str(out)]
+
+
 def finished(out: Path, steps: Optional[int] = None) -> bool:
     """Whether the run in `out` saved a checkpoint at its budget (or at `steps`, when given).
     Read from the checkpoint's config, never its weights."""

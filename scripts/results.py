@@ -18,7 +18,8 @@ from cantabile_core.files import atomic_write_bytes
 from cantabile_core.rl import hardware
 
 ROOT = Path(__file__).resolve().parents[1]
-ORDER = ("robopianist", "e2e", "residual_rp", "residual_e2e", "e2e_ir", "e2e_ot", "residual_kinematic")
+ORDER = ("robopianist", "e2e", "residual_rp", "residual_e2e", "e2e_ir", "e2e_ot", "residual_kinematic", "kinematic_rehearsed")
+SWEPT = ("residual_kinematic", "kinematic_rehearsed")  # shipped policies whose intensity sweep is reported
 KINEMATIC_SWEEP_SONGS = ("twinkle", "clair_de_lune", "nocturne")  # 11 rollouts each
 FINGERING_BIN = 10_000  # steps per bin of the discovered-fingering reward curve
 
@@ -76,7 +77,7 @@ def collect():
             # a residual's compute includes its frozen base's training
             row["base_steps"] = config["residual"]["base"].get("steps") if config.get("residual") else None
         sweeps = [evaluation.intensity_sweep(song, d) for d, config in zip(dirs, configs)
-                  if config.get("intensity_randomization") or evaluation.method_label(config) == "residual_kinematic"]
+                  if config.get("intensity_randomization") or evaluation.method_label(config) in SWEPT]
         for sweep in sweeps:
             sweep["checkpoint"] = str(Path(sweep["checkpoint"]).relative_to(ROOT))
         baseline = next((r for r in rows if r["method"] == "robopianist"), None)
@@ -136,6 +137,8 @@ def _steps(row) -> str:
     """Steps trained against the budget; for a residual, its base's steps plus its own."""
     if row.get("checkpoint") is None:
         return "no training"
+    if row["method"] == "kinematic_rehearsed":  # performances of the kinematic pianist, no network
+        return f"no training; rehearsed: {row['train_steps']:,} env steps"
     if row.get("base_steps") is None:
         return f"{row['train_steps']:,} / {row['budget_steps']:,}"
     budget = protocols.PROTOCOLS[row["protocol"]]
@@ -201,6 +204,9 @@ def render(data) -> str:
         residual_note = residual_on_kinematic_note(rows)
         if residual_note:
             lines += ["", residual_note]
+        rehearsal_line = rehearsal_note(rows, block["sweeps"])
+        if rehearsal_line:
+            lines += ["", rehearsal_line]
         if any(r["relative"] for r in rows):
             lines += ["", "Relative change against the RoboPianist-reward row:", "",
                       "| method | Note F1 | Onset F1 | Vel MAE | Vel F1 | Mel-L2 | Loudness corr |", "|---|---|---|---|---|---|---|"]
@@ -288,12 +294,29 @@ def residual_on_kinematic_note(rows) -> str:
             + ("each at least the base's." if held else "not both at least the base's."))
 
 
+def rehearsal_note(rows, sweeps) -> str:
+    """The rehearsed kinematic pianist against the kinematic pianist it corrects."""
+    reh = next((r for r in rows if r["method"] == "kinematic_rehearsed"), None)
+    kin = next((r for r in rows if r["method"] == "kinematic"), None)
+    if not (reh and kin):
+        return ""
+    parts = [f"{name} {_f(kin[key])} -> {_f(reh[key])} ({reh[key] - kin[key]:+.3f})"
+             for key, name in (("note_f1", "Note F1"), ("onset_f1", "Onset F1"), ("velocity_f1", "Velocity F1"))]
+    slopes = {s["checkpoint"]: s["slope"] for s in sweeps}
+    slope = slopes.get(reh["checkpoint"])
+    swept = (f"; intensity slope {_f(slopes['kinematic'])} -> {_f(slope)}" if slope is not None and "kinematic" in slopes
+             else "")
+    return (f"The rehearsed kinematic pianist (`kinematic_rehearsed`: the same controller, each strike's velocity "
+            f"corrected by what it heard in {reh['train_steps']:,} env steps of its own performances, "
+            f"`cantabile rehearse`) against the kinematic pianist at c = 1: " + ", ".join(parts) + swept + ".")
+
+
 def default_policy_note(data) -> str:
     """Which approach the studio defaults to, and the numbers behind it."""
     pairs, defaults = [], []
     for song, block in data["songs"].items():
         kin = next((r for r in block["rows"] if r["method"] == "kinematic"), None)
-        trained = [r for r in block["rows"] if r.get("checkpoint") and not r["method"].startswith("residual_kinematic")]
+        trained = [r for r in block["rows"] if r.get("checkpoint") and r["method"] not in SWEPT]
         if kin and trained:
             best = max(trained, key=lambda r: r["note_f1"])
             pairs.append(f"{song} {_f(kin['note_f1'])} against {_f(best['note_f1'])} ({best['method']})")

@@ -25,6 +25,12 @@ from cantabile_core.protocols import MAX_STEPS, METHODS
 from cantabile_core.rl.hardware import core_share
 
 TERMINAL = ("done", "failed", "cancelled")
+# Besides training: a rehearsal (`cantabile rehearse`), the kinematic pianist correcting its
+# strikes' velocities by playing the song over and over. It has no steps, base or seed of
+# its own: `iterations` performances at each rehearsed intensity.
+REHEARSE = "rehearse"
+JOB_METHODS = METHODS + (REHEARSE,)
+MAX_ITERATIONS = 50
 JOB_ID = re.compile(r"\d{8}-\d{6}-[0-9a-f]{4}")  # what `submit` generates: the only names a request may reach
 MAX_SEED = 2**32 - 1  # what numpy's and torch's seeding accept everywhere
 MIN_STEPS = 1_000  # a short job warms up on a fifth of its steps (200 here), then updates on every step
@@ -114,11 +120,16 @@ class JobManager:
 
     # API.
 
-    def submit(self, song: str, method: str, steps: int, seed: int = 0, intensity_randomization: bool = False,
-               base: Optional[Path] = None, base_id: Optional[str] = None, song_arg: Optional[str] = None) -> Dict:
+    def submit(self, song: str, method: str, steps: int = 0, seed: int = 0, intensity_randomization: bool = False,
+               base: Optional[Path] = None, base_id: Optional[str] = None, song_arg: Optional[str] = None,
+               iterations: Optional[int] = None) -> Dict:
         """Queues a job. `song` is the studio's name for it, `song_arg` what `cantabile train --song` gets."""
-        if method not in METHODS:
-            raise JobError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
+        if method not in JOB_METHODS:
+            raise JobError(f"unknown method {method!r}; valid: {', '.join(JOB_METHODS)}")
+        if method == REHEARSE:
+            return self._submit_rehearsal(song, base, intensity_randomization, song_arg, iterations)
+        if iterations is not None:
+            raise JobError(f"iterations are for a rehearsal, not {method!r}")
         if not isinstance(steps, int) or isinstance(steps, bool) or not MIN_STEPS <= steps <= MAX_STEPS:
             raise JobError(f"steps must be an integer in {MIN_STEPS:,}..{MAX_STEPS:,} (the warm-up plus updates, "
                            f"at most the paper protocol's budget), got {steps!r}")
@@ -128,10 +139,24 @@ class JobManager:
             raise JobError("a residual job needs a base policy")
         if method != "residual" and base is not None:
             raise JobError(f"a base policy is only for residual jobs, not {method!r}")
+        return self._queue({"song": song, "method": method, "steps": steps, "seed": seed,
+                            "intensity_randomization": bool(intensity_randomization), "base": str(base) if base else None,
+                            "base_id": base_id, "song_arg": song_arg or song})
+
+    def _submit_rehearsal(self, song: str, base, intensity_randomization: bool, song_arg: Optional[str],
+                          iterations: Optional[int]) -> Dict:
+        if base is not None or intensity_randomization:
+            raise JobError("a rehearsal plays the kinematic pianist itself, at the intensities it rehearses: "
+                           "it takes no base policy and no intensity randomisation")
+        if iterations is not None and (not isinstance(iterations, int) or isinstance(iterations, bool)
+                                       or not 1 <= iterations <= MAX_ITERATIONS):
+            raise JobError(f"iterations must be an integer in 1..{MAX_ITERATIONS}, got {iterations!r}")
+        return self._queue({"song": song, "method": REHEARSE, "steps": 0, "seed": 0, "intensity_randomization": False,
+                            "base": None, "base_id": None, "song_arg": song_arg or song, "iterations": iterations})
+
+    def _queue(self, fields: Dict) -> Dict:
         job_id = time.strftime("%Y%m%d-%H%M%S") + "-" + uuid.uuid4().hex[:4]
-        job = {"id": job_id, "song": song, "method": method, "steps": steps, "seed": seed,
-               "intensity_randomization": bool(intensity_randomization), "base": str(base) if base else None,
-               "base_id": base_id, "song_arg": song_arg or song, "status": "queued", "created": time.time(), "pid": None}
+        job = {"id": job_id, **fields, "status": "queued", "created": time.time(), "pid": None}
         (self.dir / job_id).mkdir(parents=True)
         self._write(job)
         self._schedule()
@@ -214,6 +239,8 @@ class JobManager:
         return core_share(self.max_running, reserved=1)
 
     def _command(self, job: Dict) -> List[str]:
+        if job["method"] == REHEARSE:
+            return launch.rehearse_command(job["song_arg"], self.dir / job["id"] / "run", iterations=job.get("iterations"))
         extra = ["--eval-every", str(max(min(10_000, job["steps"] // 4), 1)),
                  "--checkpoint-every", str(max(min(25_000, job["steps"] // 2), 1))]
         if job["steps"] < 20_000:
@@ -255,6 +282,8 @@ class JobManager:
                         continue
                     if rc == 0 and self._finished(job):
                         self._end(job, returncode=rc)
+                    elif rc == 0 and job["method"] == REHEARSE:
+                        self._end(job, "the rehearsal ended without writing its checkpoint", returncode=rc)
                     elif rc == 0:  # a trainer sent SIGTERM/SIGINT from outside saves and exits 0 short of its budget
                         self._end(job, f"the trainer was stopped before its {job['steps']:,} steps; "
                                        "its last checkpoint is kept", returncode=rc)

@@ -287,7 +287,9 @@ class Library:
         except checkpoints.CheckpointError:
             return None
         method = method_label(config)
-        return PolicyEntry(pid, f"{label}: {method}, {config['steps']:,} steps", method, int(config["steps"]), source, path)
+        what = (f"the kinematic pianist, rehearsed ({config['steps']:,} simulated steps)" if config.get("rehearsal")
+                else f"{method}, {config['steps']:,} steps")
+        return PolicyEntry(pid, f"{label}: {what}", method, int(config["steps"]), source, path)
 
     def policy(self, song_name: str, policy_id: str) -> PolicyEntry:
         entries = self._policies(song_name)  # fresh: a job's checkpoint may have just appeared

@@ -28,10 +28,9 @@ from pydantic import BaseModel
 from cantabile_core import audio, checkpoints, constants as C, performance as perf_io, songs
 from cantabile_core.cli.args import positive_int
 from cantabile_core.env import CantabileEnv
-from cantabile_core.protocols import METHODS
 
 from studio.guard import Guard, allowed_hosts, host_name
-from studio.jobs import JobConflict, JobError, JobManager, UnknownJob
+from studio.jobs import JOB_METHODS, JobConflict, JobError, JobManager, UnknownJob
 from studio.library import KINEMATIC, MAX_UPLOAD_BYTES, Library, LibraryError, TooLarge, UnknownName
 from studio.session import SPEEDS, LiveSession
 from studio.video_export import VideoExport
@@ -189,11 +188,12 @@ class VideoBody(BaseModel):
 
 class JobBody(BaseModel):
     song: str  # the studio's name of the song to train (sent, not taken from what plays now)
-    method: str
-    steps: int
+    method: str  # a training method, or rehearse
+    steps: int = 0  # a training job's budget
     seed: int = 0
     intensity_randomization: bool = False
     base: Optional[str] = None  # a policy id of that song
+    iterations: Optional[int] = None  # a rehearsal's performances per intensity (its default when None)
 
 
 # Status codes by exception type (most specific first); anything else in these families is 400.
@@ -245,7 +245,7 @@ def create_app(studio: Studio, port: int = 8080, allow_hosts=(), token: Optional
 
     def catalog() -> dict:
         """What changes only when the library or the song does: songs, policies, choices."""
-        return {"viser_port": studio.viser.get_port(), "speeds": SPEEDS, "methods": METHODS,
+        return {"viser_port": studio.viser.get_port(), "speeds": SPEEDS, "methods": JOB_METHODS,
                 "intensity_range": [C.INTENSITY_MIN, C.INTENSITY_MAX],
                 "songs": studio.library.song_names(), "policies": studio.library.as_dicts(studio.session.song.name)}
 
@@ -424,7 +424,7 @@ def create_app(studio: Studio, port: int = 8080, allow_hosts=(), token: Optional
                 if base is None:
                     raise JobError(f"{entry.label} cannot be a base: choose the kinematic pianist or a trained policy")
             return studio.jobs.submit(song, body.method, body.steps, body.seed, body.intensity_randomization, base,
-                                      body.base, song_arg=studio.library.train_argument(song))
+                                      body.base, song_arg=studio.library.train_argument(song), iterations=body.iterations)
         except (JobError, LibraryError) as error:
             bad(error)
 

@@ -81,6 +81,35 @@ def test_an_upload_plays_with_the_kinematic_pianist(tmp_path):
         own.close()
 
 
+def test_a_rehearsal_job_on_an_upload_gives_a_policy_that_plays_it(tmp_path):
+    """Upload a score, rehearse it from the page's job form, play the rehearsed pianist."""
+    own = Studio("twinkle", tmp_path)
+    client = TestClient(create_app(own, PORT), base_url=BASE)
+    try:
+        r = client.post("/api/upload", files={"file": ("scale.mid", midi_bytes([(60 + i, 0.4 * i, 0.4 * i + 0.3) for i in range(4)]), "audio/midi")})
+        song = r.json()["song"]
+        assert "rehearse" in client.get("/api/state").json()["methods"]
+        for body, what in (({"base": "kinematic"}, "no base"), ({"intensity_randomization": True}, "no base"),
+                           ({"iterations": 0}, "1..50"), ({"iterations": 51}, "1..50")):
+            r = client.post("/api/jobs", json={"song": song, "method": "rehearse", **body})
+            assert r.status_code == 422 and what in r.json()["error"], (body, r.json())
+        r = client.post("/api/jobs", json={"song": "twinkle", "method": "e2e", "steps": 2000, "iterations": 3})
+        assert r.status_code == 422 and "iterations are for a rehearsal" in r.json()["error"]
+        job = client.post("/api/jobs", json={"song": song, "method": "rehearse", "iterations": 1}).json()
+        wait_for(lambda: client.get(f"/api/jobs/{job['id']}").json()["status"] in ("done", "failed"), 180, "the rehearsal")
+        done = client.get(f"/api/jobs/{job['id']}").json()
+        assert done["status"] == "done", done
+        assert len(done["curve"]) == 5 and all(row["eval/note_f1"] is not None for row in done["curve"])  # one per intensity
+        assert "performance  0" in done["log_tail"]
+        assert client.post("/api/select", json={"song": song, "policy": f"job:{job['id']}"}).status_code == 200
+        state = client.get("/api/state").json()
+        entry = next(p for p in state["policies"] if p["id"] == f"job:{job['id']}")
+        assert state["policy"] == entry["id"] and "kinematic pianist, rehearsed" in entry["label"]
+        assert not state.get("error")
+    finally:
+        own.close()
+
+
 def test_unknown_song_and_policy_leave_the_performance_untouched(client):
     before = client.get("/api/state").json()
     r = client.post("/api/select", json={"song": "moonlight"})

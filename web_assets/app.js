@@ -453,9 +453,15 @@ function wire() {
     } catch (err) { say(err.message, true); }
     e.target.value = "";
   };
+  // A rehearsal has no steps, seed, randomisation or base of its own: those fields rest.
+  $("job-method").onchange = () => {
+    const rehearse = $("job-method").value === "rehearse";
+    for (const id of ["job-steps", "job-seed", "job-ir", "job-base"]) $(id).disabled = rehearse;
+    $("job-start").textContent = rehearse ? "Start rehearsal" : "Start training";
+  };
   $("job-form").onsubmit = async (e) => {
     e.preventDefault();
-    const body = {
+    const body = $("job-method").value === "rehearse" ? { song: view.state.song, method: "rehearse" } : {
       song: view.state.song, method: $("job-method").value, steps: Number($("job-steps").value), seed: Number($("job-seed").value),
       intensity_randomization: $("job-ir").checked, base: $("job-base").value || null,
     };

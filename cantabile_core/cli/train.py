@@ -1,10 +1,10 @@
-"""`cantabile train`, `cantabile eval` and `cantabile intensity-sweep`."""
+"""`cantabile train`, `cantabile rehearse`, `cantabile eval` and `cantabile intensity-sweep`."""
 
 import json
 from pathlib import Path
 
 from cantabile_core import constants as C
-from cantabile_core.cli.args import UNTRAINED_POLICY_NAMES, UsageError, load_song, positive_number
+from cantabile_core.cli.args import UNTRAINED_POLICY_NAMES, UsageError, load_song, positive_int, positive_number
 from cantabile_core.protocols import METHODS, PROTOCOLS
 
 
@@ -40,6 +40,19 @@ def add_commands(sub) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("rehearse", help="the kinematic pianist plays a song over and over and corrects each strike's "
+                                        "velocity by the error it heard; writes a checkpoint (no network)")
+    p.add_argument("--song", required=True)
+    p.add_argument("--iterations", type=positive_int, default=None, help="performances per intensity (default 15, rehearsal.Settings)")
+    p.add_argument("--intensities", type=positive_number, nargs="+", default=None,
+                   help="the intensities c to rehearse at, increasing (default 0.5 0.75 1 1.25 1.5); between "
+                        "them the corrections are interpolated")
+    p.add_argument("--fingering", choices=("auto", "labels", "ot"), default="auto",
+                   help="the score's labels, or discovered (default: labels if the song has them)")
+    p.add_argument("--quiet", action="store_true", help="do not print a line per performance")
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(func=cmd_rehearse)
 
     p = sub.add_parser("eval", help="evaluate checkpoints on a song: the main comparison table")
     p.add_argument("--song", required=True)
@@ -81,6 +94,29 @@ def cmd_train(args) -> int:
     except (train.TrainError, ValueError) as error:
         raise UsageError(str(error)) from None
     print(f"checkpoint: {out}")
+    return 0
+
+
+def cmd_rehearse(args) -> int:
+    from cantabile_core import rehearsal  # MuJoCo: 4 s
+
+    song = load_song(args.song)
+    try:
+        given = {"iterations": args.iterations, "intensities": tuple(args.intensities) if args.intensities else None}
+        settings = rehearsal.Settings(**{k: v for k, v in given.items() if v is not None})
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+
+    def show(row):
+        if not args.quiet:
+            print(f"c {row['intensity']:.2f} performance {row['performance']:>2}: Note F1 {row['note_f1']:.3f}  "
+                  f"Onset F1 {row['onset_f1']:.3f}  Velocity F1 {row['velocity_f1']:.3f}  "
+                  f"on time {row['on_time']}, within 8 of g_cmd {row['within_8']}", flush=True)
+
+    result = rehearsal.rehearse(song, settings, fingering=args.fingering, on_performance=show)
+    out = rehearsal.save(args.out, song, result, settings)
+    kept = ", ".join(f"c {c:g}: performance {i}" for c, i in result.chosen.items())
+    print(f"kept {kept}\ncheckpoint: {out}")
     return 0
 
 

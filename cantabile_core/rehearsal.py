@@ -1,0 +1,176 @@
+"""Rehearsal: the kinematic pianist plays a song again and again in the simulator and,
+note by note, corrects the velocity it aims each strike at by the error it heard.
+
+This is iterative learning control on a repeated task. The strike calibration
+(`scripts/calibrate_strike.py`) is measured on one finger striking from rest; in a song
+the hand is moving, the finger may not have reached its height and its neighbours hold
+keys, so a strike sounds 15-22 MIDI velocity (sd) off the velocity it was aimed at. That
+error belongs to the note's context, and the simulation is deterministic, so it repeats
+from one performance to the next. Rehearsal at intensity c:
+
+    aim_k(n) = g_cmd(n) + o_k(n),    o_0 = 0
+    o_{k+1}(n) = clip(o_k(n) - gain_n (v_k(n) - g_cmd(n)), -limit, limit)
+
+for every stroke n that sounded in its written step at velocity v_k(n). A stroke that was
+sounding on time and is lost after its own correction goes back to the last aim at which
+it sounded, and its gain halves (a different strike can land late). The corrections of
+the performance that scored best (Note F1 + Onset F1 + Velocity F1, the uncorrected one
+included, so rehearsal never keeps a worse performance than it started from) are kept.
+
+Rehearsing at a few intensities and interpolating between them (`kinematic.Rehearsal`)
+lets the intensity command move freely at run time. No network and no reward are
+involved: a rehearsal is N rollouts of the score-driven pianist, minutes of simulation.
+
+A rehearsal ships as a checkpoint directory (`checkpoints.py`): its config names the
+method `kinematic_rehearsed`, the kinematic plan's fingerprint and how it was rehearsed;
+its tensors hold the corrections. It replays on that plan and calibration only.
+"""
+
+import json
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, List, Optional, Sequence
+
+import numpy as np
+
+from cantabile_core import checkpoints, kinematic, rollout
+from cantabile_core.env import CantabileEnv, TaskConfig
+from cantabile_core.files import atomic_write_bytes
+from cantabile_core.rl import hardware
+from cantabile_core.targets import check_intensity, command_velocity
+
+METHOD = "kinematic_rehearsed"
+DEFAULT_INTENSITIES = (0.5, 0.75, 1.0, 1.25, 1.5)
+
+
+@dataclass(frozen=True)
+class Settings:
+    """How a song is rehearsed (the defaults were chosen on nocturne and Clair de Lune:
+    15 performances bring 70-80% of the on-time strikes within 8 of g_cmd)."""
+
+    iterations: int = 15  # performances per intensity, the uncorrected first one included
+    gain: float = 0.5  # of the error heard, per performance
+    limit: float = 40.0  # largest correction, MIDI velocity
+    tolerance: float = 2.0  # errors this small are left alone
+    intensities: Sequence[float] = DEFAULT_INTENSITIES
+
+    def __post_init__(self):
+        if self.iterations < 1:
+            raise ValueError(f"iterations must be at least 1, got {self.iterations}")
+        if not 0 < self.gain <= 1:
+            raise ValueError(f"gain must be in (0, 1], got {self.gain}")
+        if not self.intensities or list(self.intensities) != sorted(set(self.intensities)):
+            raise ValueError(f"intensities must be distinct and increasing, got {list(self.intensities)}")
+        for c in self.intensities:
+            check_intensity(c, trained_range=True)  # the range the studio's slider steers
+
+
+@dataclass
+class Result:
+    rehearsal: kinematic.Rehearsal
+    history: List[dict] = field(default_factory=list)  # one row per performance
+    chosen: Dict[float, int] = field(default_factory=dict)  # intensity -> the performance kept
+    env_steps: int = 0
+    fingering: str = ""
+
+
+def stroke_errors(pianist: kinematic.KinematicPianist, env: CantabileEnv, intensity: float) -> Dict[tuple, Optional[float]]:
+    """Per stroke (finger, onset, key): realised - commanded velocity if it sounded in its
+    written step, else None."""
+    sounded = {(step, key): velocity for step, key, velocity, _ in env.task.performance.onsets}
+    errors = {}
+    for s in pianist.strokes:
+        v = sounded.get((s.onset, s.key))
+        g = int(command_velocity([s.velocity], intensity)[0])
+        errors[(s.finger, s.onset, s.key)] = None if v is None else float(v - g)
+    return errors
+
+
+def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", plan: Optional[kinematic.Plan] = None,
+             on_performance: Optional[Callable[[dict], None]] = None) -> Result:
+    """Rehearses `song` at each of the settings' intensities; `on_performance(row)` sees
+    each performance's scores as it is played."""
+    plan = plan or kinematic.PLAN
+    result = Result(rehearsal=None)
+    strokes = None
+    offsets = []
+    for c in settings.intensities:
+        env = CantabileEnv(song, TaskConfig(intensity=c, fingering=fingering), seed=0)
+        env.reset(seed=0)
+        pianist = kinematic.KinematicPianist(env, plan=plan)
+        if strokes is None:
+            strokes = np.array([(s.finger, s.onset, s.key) for s in pianist.strokes], dtype=np.int64).reshape(-1, 3)
+            result.fingering = pianist.fingering_mode
+        keys = [tuple(int(x) for x in row) for row in strokes]
+        aim = {k: 0.0 for k in keys}
+        gain = {k: settings.gain for k in keys}
+        last_on_time: Dict[tuple, float] = {}
+        best = None
+        for iteration in range(settings.iterations):
+            pianist.rehearsal = kinematic.Rehearsal(np.array([c]), strokes, np.array([[aim[k] for k in keys]]))
+            pianist.forget_strikes()
+            played = rollout.rollout(env, pianist, seed=0)
+            result.env_steps += played.steps
+            scores = played.metrics(with_audio=False)
+            errors = stroke_errors(pianist, env, c)
+            heard = [e for e in errors.values() if e is not None]
+            row = {"intensity": c, "performance": iteration, "note_f1": scores["note_f1"],
+                   "onset_f1": scores["onset_f1"], "velocity_f1": scores["velocity_f1"],
+                   "on_time": len(heard), "within_8": int(np.sum(np.abs(heard) <= 8)) if heard else 0,
+                   "env_steps": result.env_steps}
+            result.history.append(row)
+            if on_performance is not None:
+                on_performance(row)
+            score = scores["note_f1"] + scores["onset_f1"] + (scores["velocity_f1"] or 0.0)
+            if best is None or score > best[0]:
+                best = (score, dict(aim), iteration)
+            for k, error in errors.items():
+                if error is None:
+                    if k in last_on_time and aim[k] != last_on_time[k]:  # lost by its own correction
+                        aim[k], gain[k] = last_on_time[k], gain[k] / 2
+                    continue
+                last_on_time[k] = aim[k]
+                if abs(error) > settings.tolerance:
+                    aim[k] = float(np.clip(aim[k] - gain[k] * error, -settings.limit, settings.limit))
+        offsets.append([best[1][k] for k in keys])
+        result.chosen[c] = best[2]
+    result.rehearsal = kinematic.Rehearsal(np.array(settings.intensities, dtype=np.float64), strokes,
+                                           np.array(offsets, dtype=np.float64))
+    return result
+
+
+# --- As a checkpoint -------------------------------------------------------------------
+
+
+def save(directory: Path, song, result: Result, settings: Settings, plan: Optional[kinematic.Plan] = None) -> Path:
+    """Writes the rehearsal as a checkpoint directory (config, tensors, one metrics row per
+    performance); every file is replaced atomically, the tensors before the config."""
+    plan = plan or kinematic.PLAN
+    env = CantabileEnv(song, TaskConfig(fingering=result.fingering), seed=0)
+    directory = Path(directory)
+    config = {
+        "song": song.name, "song_source": song.source, "method": METHOD, "steps": result.env_steps, "seed": 0,
+        "protocol": None, "budget_steps": result.env_steps, "intensity_randomization": False,
+        "fingering": result.fingering,
+        "observation": {"dim": env.observation_dim, "layout": env.observation_layout},
+        "action": {"dim": env.action_dim, "names": env.action_names,
+                   "low": env.action_low.tolist(), "high": env.action_high.tolist()},
+        "task": {**asdict(TaskConfig(fingering=result.fingering))},
+        "residual": None,
+        "rehearsal": {"base": {"method": checkpoints.KINEMATIC_BASE, "plan": plan.version,
+                               "kinematic": kinematic.fingerprint(plan)},
+                      "settings": {**asdict(settings), "intensities": list(settings.intensities)},
+                      "chosen": {str(c): i for c, i in result.chosen.items()}},
+        "device": "cpu",
+        "host": {"cpus": os.cpu_count(), "machine": platform.machine(), "cpu_model": hardware.cpu_info()["model"]},
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    checkpoints.save_checkpoint(directory, config, checkpoints.rehearsal_tensors(result.rehearsal))
+    # Scores under the names a training log gives its evaluations (the studio's job curve reads them).
+    lines = "".join(json.dumps({"step": r["env_steps"], **{f"eval/{k}" if k.endswith("_f1") else k: v
+                                                          for k, v in r.items()}}) + "\n" for r in result.history)
+    atomic_write_bytes(directory / checkpoints.METRICS, lines.encode())
+    return directory

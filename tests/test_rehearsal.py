@@ -1,0 +1,117 @@
+"""Rehearsal (`rehearsal.py`): corrections learnt by playing a song, kept as a checkpoint."""
+
+import json
+
+import numpy as np
+import pytest
+
+from cantabile_core import checkpoints, kinematic, rehearsal, rollout, songs
+from cantabile_core.cli import main as cli_main
+from conftest import embedded
+
+
+def _stroke(finger, onset, key):
+    return kinematic.Stroke(finger=finger, key=key, onset=onset, release=onset + 4, velocity=60)
+
+
+def test_corrections_interpolate_between_rehearsed_intensities_and_hold_beyond():
+    r = kinematic.Rehearsal(np.array([0.5, 1.0, 1.5]), np.array([[1, 10, 40], [6, 12, 30]]),
+                            np.array([[-10.0, 4.0], [0.0, 8.0], [20.0, 12.0]]))
+    assert r.offset(_stroke(1, 10, 40), 0.75) == pytest.approx(-5.0)
+    assert r.offset(_stroke(1, 10, 40), 1.25) == pytest.approx(10.0)
+    assert r.offset(_stroke(6, 12, 30), 0.3) == pytest.approx(4.0)  # below the lowest: the lowest's
+    assert r.offset(_stroke(6, 12, 30), 1.5) == pytest.approx(12.0)
+    assert r.offset(_stroke(2, 10, 40), 1.0) == 0.0  # a stroke it never rehearsed
+    with pytest.raises(ValueError, match="other strokes"):
+        r.check([_stroke(1, 10, 40)])
+    with pytest.raises(ValueError, match="increasing intensities"):
+        kinematic.Rehearsal(np.array([1.0, 0.5]), np.array([[1, 10, 40]]), np.zeros((2, 1)))
+
+
+def test_settings_refuse_what_cannot_be_rehearsed():
+    with pytest.raises(ValueError, match="increasing"):
+        rehearsal.Settings(intensities=(1.0, 0.5))
+    with pytest.raises(ValueError, match="intensity"):
+        rehearsal.Settings(intensities=(1.0, 3.0))
+    with pytest.raises(ValueError, match="iterations"):
+        rehearsal.Settings(iterations=0)
+
+
+@pytest.fixture(scope="module")
+def rehearsed(tmp_path_factory):
+    """Twinkle rehearsed at c = 1.2 for two performances (the second is the corrected one)."""
+    song = songs.load("twinkle")
+    settings = rehearsal.Settings(iterations=2, intensities=(1.2,))
+    result = rehearsal.rehearse(song, settings)
+    directory = rehearsal.save(tmp_path_factory.mktemp("rehearsal") / "twinkle", song, result, settings)
+    return song, result, directory
+
+
+def test_rehearsal_brings_more_strikes_within_8_of_their_velocity(rehearsed):
+    _, result, _ = rehearsed
+    first, second = result.history
+    assert first["performance"] == 0 and second["performance"] == 1
+    # Measured: 12 of 29 on-time strikes within 8 of g_cmd uncorrected, 18 after one correction.
+    assert second["within_8"] >= first["within_8"] + 3
+    assert second["velocity_f1"] > first["velocity_f1"]
+    assert result.chosen == {1.2: 1}
+    assert np.any(result.rehearsal.offsets != 0)
+    assert np.all(np.abs(result.rehearsal.offsets) <= rehearsal.Settings().limit)
+
+
+def test_a_rehearsal_checkpoint_replays_the_performance_it_kept(rehearsed):
+    song, result, directory = rehearsed
+    config = checkpoints.read_config(directory)
+    assert config["method"] == rehearsal.METHOD and config["steps"] == result.env_steps == 2 * 158
+    assert config["rehearsal"]["base"]["kinematic"] == kinematic.fingerprint()
+    env, policy = rollout.build_policy(directory, song, 1.2)
+    assert isinstance(policy, kinematic.KinematicPianist) and policy.rehearsal is not None
+    scores = rollout.rollout(env, policy).metrics(with_audio=False)
+    kept = result.history[result.chosen[1.2]]
+    assert (scores["note_f1"], scores["onset_f1"], scores["velocity_f1"]) == (
+        kept["note_f1"], kept["onset_f1"], kept["velocity_f1"])
+    logged = checkpoints.read_metrics(directory)
+    assert [r["performance"] for r in logged] == [0, 1]
+
+
+def test_a_rehearsal_refuses_another_calibration_and_another_song(rehearsed, tmp_path):
+    song, _, directory = rehearsed
+    changed = tmp_path / "changed"
+    changed.mkdir()
+    (changed / checkpoints.WEIGHTS).write_bytes((directory / checkpoints.WEIGHTS).read_bytes())
+    config = json.loads((directory / checkpoints.CONFIG).read_text())
+    config["rehearsal"]["base"]["kinematic"]["calibration"] = "0" * 16
+    (changed / checkpoints.CONFIG).write_text(json.dumps(config))
+    with pytest.raises(checkpoints.CheckpointError, match="calibration.*rehearse"):
+        rollout.build_policy(changed, song, 1.0)
+    # Nocturne's strokes are not twinkle's (the observation shapes agree: both are two-hand songs).
+    with pytest.raises(checkpoints.CheckpointError, match="rehearsed on other strokes"):
+        rollout.build_policy(directory, songs.load("nocturne"), 1.0)
+
+
+def test_cli_rehearse_names_bad_intensities(capsys, tmp_path):
+    assert cli_main(["rehearse", "--song", "twinkle", "--intensities", "1.5", "1.0", "--out", str(tmp_path)]) == 2
+    assert "distinct and increasing" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
+def test_cli_rehearse_writes_a_checkpoint_that_eval_scores(capsys, tmp_path):
+    out = tmp_path / "rehearsed"
+    assert cli_main(["rehearse", "--song", "twinkle", "--iterations", "1", "--intensities", "1", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    kinematic_row = next(r for r in embedded()["songs"]["twinkle"]["rows"] if r["method"] == "kinematic")
+    assert f"c 1.00 performance  0: Note F1 {kinematic_row['note_f1']:.3f}" in printed and f"checkpoint: {out}" in printed
+    assert cli_main(["eval", "--song", "twinkle", "--checkpoints", str(out), "--json"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    # One performance, nothing corrected yet: exactly the kinematic pianist's c = 1 row.
+    assert row["method"] == rehearsal.METHOD
+    assert (row["note_f1"], row["velocity_f1"]) == (kinematic_row["note_f1"], kinematic_row["velocity_f1"])
+
+
+def test_cli_help_names_the_default_settings():
+    from cantabile_core.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command").choices["rehearse"]
+    helps = {a.dest: a.help for a in sub._actions}
+    assert f"default {rehearsal.Settings().iterations}," in helps["iterations"]
+    assert "default " + " ".join(f"{c:g}" for c in rehearsal.Settings().intensities) in helps["intensities"]
