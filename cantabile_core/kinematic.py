@@ -36,7 +36,9 @@ The solver is closed loop: every step starts from the physics state the simulato
 reached, so a finger held back by a key or pushed off course is corrected next step.
 
 Every setting is a field of one `Plan`; `PLANS` keeps each plan a shipped residual was
-trained on, and `PLAN` is the one that plays when none is named.
+trained on, and `PLAN` is the one that plays when none is named. A `Rehearsal`
+(`rehearsal.py`: corrections learnt by playing the song) moves each strike's aim off
+g_cmd by what the pianist heard it sound at in its own performances.
 """
 
 from dataclasses import dataclass, field
