@@ -212,8 +212,8 @@ class Rehearsal:
     stroke, how far from the commanded velocity g_cmd to aim its strike so that it sounds
     at g_cmd, at each intensity rehearsed. In the song, a strike does not start from the
     calibration probe's state (the hand is moving, the finger has not reached its height,
-    neighbours hold keys), and the probe's velocity comes out 15-22 off (sd); the error is
-    the finger's context, so it repeats from one performance to the next and a correction
+    neighbours hold keys), and most strikes sound more than 8 off the probe's velocity; the
+    error is the finger's context, so it repeats from one performance to the next and a correction
     learnt by playing the song carries over. Between two rehearsed intensities the
     correction is interpolated, beyond them the nearest one's is used."""
 

@@ -245,7 +245,8 @@ def test_a_residual_on_the_kinematic_base_trains_and_refuses_a_changed_calibrati
                                       concurrent=False, progress=False, compile="off"))
 
 
-# The fingerprint the shipped residuals recorded when they were trained (sessions 12 and 13).
+# The fingerprint plan 2's residuals recorded when they were trained (sessions 12 and 13); a
+# plan stays in PLANS, under its fingerprint, for whatever was trained on it.
 PLAN_2_FINGERPRINT = {"calibration": "735946ab9fed5eb5", "controller": "45694a0935ec86b1"}
 
 
@@ -268,7 +269,7 @@ def test_a_shipped_residual_replays_on_the_plan_it_learnt_on_and_an_unknown_plan
         policy = checkpoints.load_policy(ckpt, env)
         assert policy.base.plan is checkpoints.kinematic_plan(base)
         plans[song] = policy.base.plan.version
-    assert plans == {"nocturne": 3, "clair_de_lune": 2}
+    assert plans == {"nocturne": 3, "clair_de_lune": 6}
     unknown = dict(base, kinematic=dict(base["kinematic"], controller="0" * 16))
     with pytest.raises(checkpoints.CheckpointError, match="controller"):
         checkpoints.kinematic_base(env, unknown)
