@@ -62,8 +62,9 @@ def test_state_and_roll(client):
     assert state["waiting"] and state["step"] == 0 and not state["playing"]
     assert client.post("/api/control", json={"action": "play"}).json()["waiting"] is False
     assert state["song"] == "twinkle" and state["steps"] == 158
-    # No checkpoint ships for twinkle: the score-driven pianist plays it, with no training.
-    assert state["policy"] == "kinematic" and state["has_policy"]
+    # Only twinkle's rehearsal ships (the score-driven pianist, its strikes corrected, no
+    # network), and its Note F1 is the highest: it plays by default.
+    assert state["policy"] == "shipped:kinematic_rehearsed" and state["has_policy"]
     roll = client.get("/api/roll").json()
     assert len(roll["notes"]) == 34 and all(n["target"] == n["written"] for n in roll["notes"])
 
@@ -176,7 +177,7 @@ def test_no_request_path_reaches_the_filesystem(client):
 def test_exports_are_named_and_valid(client):
     r = client.get("/api/export/midi")
     assert r.status_code == 200 and r.content[:4] == b"MThd"
-    assert 'filename="twinkle_kinematic_c' in r.headers["content-disposition"]
+    assert 'filename="twinkle_shipped_kinematic_rehearsed_c' in r.headers["content-disposition"]  # the default policy
     r = client.get("/api/export/wav")
     assert r.status_code == 200 and r.content[:4] == b"RIFF"
 
@@ -383,10 +384,11 @@ def test_the_live_performance_shows_every_strike_the_rollout_records():
     # Twinkle at c = 1.2 strikes one key twice within a control step (a bounce): the
     # studio's roll lists both, as the performance (and so the MIDI export) does.
     song = songs.load("twinkle")
-    env, play = rollout.build_policy("kinematic", song, 1.2)
+    default = Library(Path(tempfile.mkdtemp()), None).default_policy("twinkle")  # its rehearsal
+    env, play = rollout.build_policy(default.rollout_source, song, 1.2)
     recorded = [(step, key, velocity) for step, key, velocity, _ in rollout.rollout(env, play).performance.onsets]
     assert max(collections.Counter((s, k) for s, k, _ in recorded).values()) > 1  # the case under test
-    session = LiveSession(song, Library(Path(tempfile.mkdtemp()), None).default_policy("twinkle"), None, playing=False)
+    session = LiveSession(song, default, None, playing=False)
     try:
         session.set_intensity(1.2)
         session.restart()
@@ -518,7 +520,10 @@ def test_the_default_policy_is_the_one_with_the_highest_measured_note_f1(tmp_pat
         scores = library.note_f1(song)
         assert {"kinematic", "shipped:residual_kinematic"} <= set(scores), song
         assert library.default_policy(song).id == max(scores, key=scores.get), song
-    assert library.default_policy("twinkle").id == "kinematic"  # nothing ships for it
+    scores = library.note_f1("twinkle")  # only its rehearsal ships
+    assert library.default_policy("twinkle").id == max(scores, key=scores.get)
+    nothing = Library(tmp_path, None, shipped_dir=tmp_path / "nothing-shipped")
+    assert nothing.default_policy("twinkle").id == "kinematic"  # a song with no shipped checkpoints
     shipped = tmp_path / "shipped" / "nocturne"
     shipped.mkdir(parents=True)
     (shipped / "note_f1.json").write_text("not json")
