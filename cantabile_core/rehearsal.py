@@ -76,6 +76,8 @@ class Result:
     chosen: Dict[float, int] = field(default_factory=dict)  # intensity -> the performance kept
     env_steps: int = 0
     fingering: str = ""
+    plan: Optional[kinematic.Plan] = None  # the plan it rehearsed on, and replays on
+    settings: Optional[Settings] = None  # how
 
 
 def stroke_errors(pianist: kinematic.KinematicPianist, env: CantabileEnv, intensity: float) -> Dict[tuple, Optional[float]]:
@@ -95,7 +97,7 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
     """Rehearses `song` at each of the settings' intensities; `on_performance(row)` sees
     each performance's scores as it is played."""
     plan = plan or kinematic.PLAN
-    result = Result(rehearsal=None)
+    result = Result(rehearsal=None, plan=plan, settings=settings)
     strokes = None
     offsets = []
     for c in settings.intensities:
@@ -146,10 +148,10 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
 # --- As a checkpoint -------------------------------------------------------------------
 
 
-def save(directory: Path, song, result: Result, settings: Settings, plan: Optional[kinematic.Plan] = None) -> Path:
+def save(directory: Path, song, result: Result) -> Path:
     """Writes the rehearsal as a checkpoint directory (config, tensors, one metrics row per
     performance); every file is replaced atomically, the tensors before the config."""
-    plan = plan or kinematic.PLAN
+    plan, settings = result.plan, result.settings
     env = CantabileEnv(song, TaskConfig(fingering=result.fingering), seed=0)
     directory = Path(directory)
     config = {

@@ -43,7 +43,7 @@ def rehearsed(tmp_path_factory):
     song = songs.load("twinkle")
     settings = rehearsal.Settings(iterations=2, intensities=(1.2,))
     result = rehearsal.rehearse(song, settings)
-    directory = rehearsal.save(tmp_path_factory.mktemp("rehearsal") / "twinkle", song, result, settings)
+    directory = rehearsal.save(tmp_path_factory.mktemp("rehearsal") / "twinkle", song, result)
     return song, result, directory
 
 

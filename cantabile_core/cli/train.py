@@ -114,7 +114,7 @@ def cmd_rehearse(args) -> int:
                   f"on time {row['on_time']}, within 8 of g_cmd {row['within_8']}", flush=True)
 
     result = rehearsal.rehearse(song, settings, fingering=args.fingering, on_performance=show)
-    out = rehearsal.save(args.out, song, result, settings)
+    out = rehearsal.save(args.out, song, result)
     kept = ", ".join(f"c {c:g}: performance {i}" for c, i in result.chosen.items())
     print(f"kept {kept}\ncheckpoint: {out}")
     return 0
