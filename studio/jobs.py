@@ -1,4 +1,5 @@
-"""Training jobs started from the studio: separate processes, queued, persistent.
+"""Training jobs started from the studio: separate processes, queued, persistent. A job
+may also rehearse the song (`cantabile rehearse`) instead of training on it.
 
 Each job is a directory under DATA/jobs/<id>/ holding job.json (its record, replaced
 atomically), train.log (the trainer's output) and run/ (the checkpoint directory that
