@@ -172,6 +172,14 @@ def read_metrics(directory: Path):
     return rows
 
 
+def env_spec(env) -> dict:
+    """What a checkpoint's config records of the env its policy acts in (the shapes
+    `check_compatible` holds a later env to): observation and action."""
+    return {"observation": {"dim": env.observation_dim, "layout": env.observation_layout},
+            "action": {"dim": env.action_dim, "names": env.action_names,
+                       "low": env.action_low.tolist(), "high": env.action_high.tolist()}}
+
+
 def check_compatible(config: dict, env) -> None:
     want = int(config["observation"]["dim"])
     if want != env.observation_dim:

@@ -78,6 +78,7 @@ class Result:
     fingering: str = ""
     plan: Optional[kinematic.Plan] = None  # the plan it rehearsed on, and replays on
     settings: Optional[Settings] = None  # how
+    env_spec: Optional[dict] = None  # the env it played in (`checkpoints.env_spec`)
 
 
 def stroke_errors(pianist: kinematic.KinematicPianist, env: CantabileEnv, intensity: float) -> Dict[tuple, Optional[float]]:
@@ -107,6 +108,7 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
         if strokes is None:
             strokes = np.array([(s.finger, s.onset, s.key) for s in pianist.strokes], dtype=np.int64).reshape(-1, 3)
             result.fingering = pianist.fingering_mode
+            result.env_spec = checkpoints.env_spec(env)
         keys = [tuple(int(x) for x in row) for row in strokes]
         aim = {k: 0.0 for k in keys}
         gain = {k: settings.gain for k in keys}
@@ -152,16 +154,13 @@ def save(directory: Path, song, result: Result) -> Path:
     """Writes the rehearsal as a checkpoint directory (config, tensors, one metrics row per
     performance); every file is replaced atomically, the tensors before the config."""
     plan, settings = result.plan, result.settings
-    env = CantabileEnv(song, TaskConfig(fingering=result.fingering), seed=0)
     directory = Path(directory)
     config = {
         "song": song.name, "song_source": song.source, "method": METHOD, "steps": result.env_steps, "seed": 0,
         "protocol": None, "budget_steps": result.env_steps, "intensity_randomization": False,
         "fingering": result.fingering,
-        "observation": {"dim": env.observation_dim, "layout": env.observation_layout},
-        "action": {"dim": env.action_dim, "names": env.action_names,
-                   "low": env.action_low.tolist(), "high": env.action_high.tolist()},
-        "task": {**asdict(TaskConfig(fingering=result.fingering))},
+        **result.env_spec,
+        "task": asdict(TaskConfig(fingering=result.fingering)),
         "residual": None,
         "rehearsal": {"base": {"method": checkpoints.KINEMATIC_BASE, "plan": plan.version,
                                "kinematic": kinematic.fingerprint(plan)},

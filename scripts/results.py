@@ -12,14 +12,14 @@ import platform
 import sys
 from pathlib import Path
 
-from cantabile_core import checkpoints, evaluation, kinematic, metrics, protocols, songs
+from cantabile_core import checkpoints, evaluation, kinematic, metrics, protocols, rehearsal, songs
 from cantabile_core import constants as C
 from cantabile_core.files import atomic_write_bytes
 from cantabile_core.rl import hardware
 
 ROOT = Path(__file__).resolve().parents[1]
-ORDER = ("robopianist", "e2e", "residual_rp", "residual_e2e", "e2e_ir", "e2e_ot", "residual_kinematic", "kinematic_rehearsed")
-SWEPT = ("residual_kinematic", "kinematic_rehearsed")  # shipped policies whose intensity sweep is reported
+ORDER = ("robopianist", "e2e", "residual_rp", "residual_e2e", "e2e_ir", "e2e_ot", "residual_kinematic", rehearsal.METHOD)
+SWEPT = ("residual_kinematic", rehearsal.METHOD)  # shipped policies whose intensity sweep is reported
 KINEMATIC_SWEEP_SONGS = ("twinkle", "clair_de_lune", "nocturne")  # 11 rollouts each
 FINGERING_BIN = 10_000  # steps per bin of the discovered-fingering reward curve
 
@@ -137,7 +137,7 @@ def _steps(row) -> str:
     """Steps trained against the budget; for a residual, its base's steps plus its own."""
     if row.get("checkpoint") is None:
         return "no training"
-    if row["method"] == "kinematic_rehearsed":  # performances of the kinematic pianist, no network
+    if row["method"] == rehearsal.METHOD:  # performances of the kinematic pianist, no network
         return f"no training; rehearsed: {row['train_steps']:,} env steps"
     if row.get("base_steps") is None:
         return f"{row['train_steps']:,} / {row['budget_steps']:,}"
@@ -296,7 +296,7 @@ def residual_on_kinematic_note(rows) -> str:
 
 def rehearsal_note(rows, sweeps) -> str:
     """The rehearsed kinematic pianist against the kinematic pianist it corrects."""
-    reh = next((r for r in rows if r["method"] == "kinematic_rehearsed"), None)
+    reh = next((r for r in rows if r["method"] == rehearsal.METHOD), None)
     kin = next((r for r in rows if r["method"] == "kinematic"), None)
     if not (reh and kin):
         return ""

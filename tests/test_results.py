@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from cantabile_core import checkpoints, evaluation, songs
+from cantabile_core import checkpoints, evaluation, rehearsal, songs
 from cantabile_core import constants as C
 from cantabile_core.rl import hardware
 from conftest import embedded
@@ -47,12 +47,14 @@ def test_eval_reproduces_results_exactly(song_name):
     same_cpu = same_arithmetic(data)
     block = data["songs"][song_name]
     song = songs.load(song_name)
+    # A rehearsal is the kinematic pianist too: no torch in its rollout either.
+    rehearsals = {r["checkpoint"] for r in block["rows"] if r["method"] == rehearsal.METHOD}
     for expected in block["rows"]:
         if expected["checkpoint"] is None:  # the kinematic pianist: no checkpoint
             row = evaluation.evaluate_untrained(song, expected["policy"], expected["fingering"], taus=C.TAU_TABLE)
         else:
             row = evaluation.evaluate_one(song, ROOT / expected["checkpoint"], taus=C.TAU_TABLE)
-            if not same_cpu and expected["method"] != "kinematic_rehearsed":  # a rehearsal has no torch in it
+            if not same_cpu and expected["checkpoint"] not in rehearsals:
                 assert row["steps"] == expected["steps"] and row["train_steps"] == expected["train_steps"]
                 assert abs(row["note_f1"] - expected["note_f1"]) <= 0.05, (expected["checkpoint"], row["note_f1"])
                 continue
@@ -62,7 +64,7 @@ def test_eval_reproduces_results_exactly(song_name):
         for tau in C.TAU_TABLE:
             assert same(row[f"velocity_f1@{tau:g}"], expected[f"velocity_f1@{tau:g}"])
     for sweep in block["sweeps"]:  # three of the eleven levels (ends and middle), to keep the suite's time
-        if sweep["checkpoint"] != "kinematic" and "rehearsed" not in sweep["checkpoint"] and not same_cpu:
+        if sweep["checkpoint"] != "kinematic" and sweep["checkpoint"] not in rehearsals and not same_cpu:
             continue  # a trained policy's sweep: reproducible on the CPU that wrote it
         levels = [r["commanded"] for r in sweep["rows"]][::5]
         source = "kinematic" if sweep["checkpoint"] == "kinematic" else ROOT / sweep["checkpoint"]

@@ -147,11 +147,7 @@ class Trainer:
             "budget_steps": cfg.steps,
             "intensity_randomization": cfg.intensity_randomization,
             "fingering": self.eval_env.task.fingering_mode + (" (labels hidden)" if cfg.hide_fingering else ""),
-            "observation": {"dim": env.observation_dim, "layout": env.observation_layout},
-            "action": {
-                "dim": env.action_dim, "names": env.action_names,
-                "low": env.action_low.tolist(), "high": env.action_high.tolist(),
-            },
+            **checkpoints.env_spec(env),
             "reward": {"lambda_vel": lambda_vel, "lambda_onset": lambda_onset},
             "task": {**asdict(cfg.task_config()), "fingering": self.eval_env.task.fingering_mode
                      if self.eval_env.task.fingering_mode in ("ot", "labels") else cfg.fingering},
