@@ -151,6 +151,11 @@ class Plan:
     # down to hover the fingertips overshoot into the keys under them: 4-6 keys sounded
     # at step 1 of every bundled song that no note asks for.
     start_steps: Optional[int] = None
+    # Added in plan 7. steps: a finger lifts `release_lead` steps early only when it must
+    # strike again within this many steps of the written release, or its key is struck
+    # again then; else it holds its key to the written release. Lifted a step early
+    # everywhere, twinkle's keys were up for 47 of the 56 frames it lost.
+    hold_to_release: Optional[int] = None
 
     def fingerprint_text(self) -> str:
         """The settings as the residual fingerprint hashes them: each under its name in
@@ -176,6 +181,15 @@ PLANS[5] = dataclasses.replace(PLANS[4], version=5, soft_depths=(0.01, 0.0125, 0
 # changes where the hand is when the probe's note comes, and half the probe's strikes sound
 # differently (2.2 apart on average, up to 25), so plan 6 is measured on its own.
 PLANS[6] = dataclasses.replace(PLANS[5], version=6, start_steps=2, calibration_file="strike_calibration_6.json")
+# 7: plan 6, and a finger holds its key to the written release unless it, or its key, is
+# needed again at once (`hold_to_release`); held keys are pressed 3 cm below the top, not 2
+# (a held key crept back over the threshold and the note ended early: `early release`,
+# scripts/diagnose_kinematic.py); a strike is held back beyond 10.5 mm off its key's centre
+# line, not 12.5 (fewer neighbours sounded). Means over c = 0.8-1.2, labels, Note F1 /
+# Onset F1: twinkle 0.840 / 0.754 -> 0.902 / 0.778, nocturne 0.604 / 0.451 -> 0.637 / 0.456,
+# Clair de Lune 0.661 / 0.506 -> 0.669 / 0.568.
+PLANS[7] = dataclasses.replace(PLANS[6], version=7, hold_to_release=2, hold_depth=0.03, strike_align=0.0105,
+                               calibration_file="strike_calibration_7.json")
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
 
@@ -563,7 +577,7 @@ class KinematicPianist:
             rehearsal.check(self.strokes)
         self.rehearsal = rehearsal
         self._by_finger: List[List[Stroke]] = [[s for s in self.strokes if s.finger == f] for f in range(10)]
-        self._lift_steps = [[s.release - self.plan.release_lead for s in mine] for mine in self._by_finger]
+        self._lift_steps = self._plan_lifts()
         self._strikes: Dict[Tuple[int, int, float], Strike] = {}
         self.forearm_plan = self._plan_forearm(targets.steps)
         """(hand, step, [tx, ty]): where each hand's forearm should be at each step (`_plan_forearm`)"""
@@ -584,6 +598,22 @@ class KinematicPianist:
         self._slide_dofs = [[int(ik._dofs[list(ik._select[:, c]).index(1.0)]) for c in (ik.forearm_tx, ik.forearm_ty)]
                             for ik in self.ik]
         self.reset()
+
+    def _plan_lifts(self) -> List[List[int]]:
+        """Per finger, the step it lifts off each of its strokes (and turns to the next)."""
+        gap = self.plan.hold_to_release
+        struck_at: Dict[int, set] = {}
+        for s in self.strokes:
+            struck_at.setdefault(s.key, set()).add(s.onset)
+        lifts = []
+        for mine in self._by_finger:
+            steps = []
+            for i, s in enumerate(mine):
+                early = gap is None or (i + 1 < len(mine) and mine[i + 1].onset - s.release < gap) \
+                    or bool(struck_at[s.key] & {s.release, s.release + 1})
+                steps.append(s.release - (self.plan.release_lead if early else 0))
+            lifts.append(steps)
+        return lifts
 
     def reset(self) -> None:
         """Forgets the warm start and the strikes held back (call at the start of an episode)."""

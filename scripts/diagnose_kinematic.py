@@ -11,7 +11,9 @@ the written onset:
   keys from its key;
 * `other`: in place and over the key, and still not sounded in time (depth, speed).
 
-Then every sounded onset that matches no written one, by cause: a re-strike of a key
+Then Note F1's losses in frames (steps x keys): each written note's frames its key was not
+down, by where in the note (never down, late, an early release, let go in between), and the
+frames a key was down that no note asks for. Then every sounded onset that matches no written one, by cause: a re-strike of a key
 while it is held (split into keys that crept back over the threshold, sensed at velocity
 5 or less, and keys struck again), a key struck by a finger that is striking or holding
 its own (a neighbour hit), or by a finger at rest. Last, the steps in which the two forearms are
@@ -38,6 +40,8 @@ REACH = kinematic.PLAN.finger_reach  # m: the planned fingering's reach, whose h
 # pressed threshold (0.5 deg from the bottom) and sank back: the finger holding it pushes
 # with about the key spring's force at the bottom, not a new strike.
 CREEP_VELOCITY = 5
+FRAME_CAUSES = ("a note never down", "before it went down (late)", "after it came up (early release)",
+                "in between (let go and struck again)", "unwritten (a key down that no note asks for)")
 
 
 def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] = None) -> Dict[str, object]:
@@ -112,8 +116,29 @@ def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] 
         busy = any(s.finger == finger and s.onset - 3 <= step <= s.release for s in pianist.strokes)
         extra["neighbour of a striking or holding finger" if busy else "a resting finger"] += 1
     return {"song": name, "fingering": pianist.fingering_mode, "metrics": metrics, "notes": notes,
-            "extra": extra, "contact_steps": int(np.sum(contact)), "steps": len(contact),
+            "extra": extra, "frames": lost_frames(pianist.strokes, env.task.targets.active, result.key_states),
+            "contact_steps": int(np.sum(contact)), "steps": len(contact),
             "strokes": len(pianist.strokes), "reach": reach, "written": len(kinematic.note_runs(env.task.targets.active))}
+
+
+def lost_frames(strokes, written: np.ndarray, down: np.ndarray) -> collections.Counter:
+    """Note F1's losses, in frames (steps x keys): each stroke's written frames its key was
+    not down, by where in the note (a note never down, before it first went down, after
+    it last came up, in between), and the frames a key was down that no note asks for."""
+    written, down = np.asarray(written[: len(down)], bool), np.asarray(down, bool)
+    lost = collections.Counter({"written": int(written.sum()), "down": int((written & down).sum()),
+                                **{cause: 0 for cause in FRAME_CAUSES}})
+    for s in strokes:
+        held = down[s.onset : s.release, s.key]
+        if not held.any():
+            lost[FRAME_CAUSES[0]] += len(held)
+            continue
+        first, last = int(np.argmax(held)), len(held) - int(np.argmax(held[::-1]))
+        lost[FRAME_CAUSES[1]] += first
+        lost[FRAME_CAUSES[2]] += len(held) - last
+        lost[FRAME_CAUSES[3]] += int((~held[first:last]).sum())
+    lost[FRAME_CAUSES[4]] = int((down & ~written).sum())
+    return lost
 
 
 def report(d: Dict[str, object]) -> str:
@@ -127,6 +152,10 @@ def report(d: Dict[str, object]) -> str:
     lines.append(f"sounded onsets matching no written note {sum(d['extra'].values())} (of {m['executed_onsets']}):")
     for cause, n in d["extra"].most_common():
         lines.append(f"  {cause:62s} {n}")
+    frames = d["frames"]
+    lines.append(f"frames (steps x keys) written {frames['written']}, down {frames['down']}; lost:")
+    for cause in FRAME_CAUSES:
+        lines.append(f"  {cause:62s} {frames[cause]}")
     lines.append(f"forearms in contact in {d['contact_steps']} of {d['steps']} steps")
     lines.append(reach_line(d["reach"]))
     return "\n".join(lines)

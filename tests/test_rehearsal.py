@@ -39,9 +39,10 @@ def test_settings_refuse_what_cannot_be_rehearsed():
 
 @pytest.fixture(scope="module")
 def rehearsed(tmp_path_factory):
-    """Twinkle rehearsed at c = 1.2 for two performances (the second is the corrected one)."""
+    """Twinkle rehearsed at c = 1 for two performances (the second is the corrected one): the
+    first two performances of its shipped rehearsal at c = 1, as the simulation is deterministic."""
     song = songs.load("twinkle")
-    settings = rehearsal.Settings(iterations=2, intensities=(1.2,))
+    settings = rehearsal.Settings(iterations=2, intensities=(1.0,))
     result = rehearsal.rehearse(song, settings)
     directory = rehearsal.save(tmp_path_factory.mktemp("rehearsal") / "twinkle", song, result)
     return song, result, directory
@@ -51,10 +52,10 @@ def test_rehearsal_brings_more_strikes_within_8_of_their_velocity(rehearsed):
     _, result, _ = rehearsed
     first, second = result.history
     assert first["performance"] == 0 and second["performance"] == 1
-    # Measured: 12 of 29 on-time strikes within 8 of g_cmd uncorrected, 18 after one correction.
+    # Measured (plan 7): 14 of 27 on-time strikes within 8 of g_cmd uncorrected, 19 of 26 after one correction.
     assert second["within_8"] >= first["within_8"] + 3
     assert second["velocity_f1"] > first["velocity_f1"]
-    assert result.chosen == {1.2: 1}
+    assert result.chosen == {1.0: 1}
     assert np.any(result.rehearsal.offsets != 0)
     assert np.all(np.abs(result.rehearsal.offsets) <= rehearsal.Settings().limit)
 
@@ -64,10 +65,10 @@ def test_a_rehearsal_checkpoint_replays_the_performance_it_kept(rehearsed):
     config = checkpoints.read_config(directory)
     assert config["method"] == rehearsal.METHOD and config["steps"] == result.env_steps == 2 * 158
     assert config["rehearsal"]["base"]["kinematic"] == kinematic.fingerprint()
-    env, policy = rollout.build_policy(directory, song, 1.2)
+    env, policy = rollout.build_policy(directory, song, 1.0)
     assert isinstance(policy, kinematic.KinematicPianist) and policy.rehearsal is not None
     scores = rollout.rollout(env, policy).metrics(with_audio=False)
-    kept = result.history[result.chosen[1.2]]
+    kept = result.history[result.chosen[1.0]]
     assert (scores["note_f1"], scores["onset_f1"], scores["velocity_f1"]) == (
         kept["note_f1"], kept["onset_f1"], kept["velocity_f1"])
     logged = checkpoints.read_metrics(directory)
