@@ -4,7 +4,7 @@ note by note, corrects the velocity it aims each strike at by the error it heard
 This is iterative learning control on a repeated task. The strike calibration
 (`scripts/calibrate_strike.py`) is measured on one finger striking from rest; in a song
 the hand is moving, the finger may not have reached its height and its neighbours hold
-keys, so at c = 1 only 20 of nocturne's 51 on-time strikes sound within 8 of the velocity
+keys, so at c = 1 only 22 of nocturne's 53 on-time strikes sound within 8 of the velocity
 they were aimed at (the first performance of its rehearsal). That error belongs to the
 note's context, and the simulation is deterministic, so it repeats
 from one performance to the next. Rehearsal at intensity c:

@@ -381,16 +381,17 @@ def test_video_export_input_is_checked(client):
 
 
 def test_the_live_performance_shows_every_strike_the_rollout_records():
-    # Twinkle at c = 1.2 strikes one key twice within a control step (a bounce): the
-    # studio's roll lists both, as the performance (and so the MIDI export) does.
-    song = songs.load("twinkle")
-    default = Library(Path(tempfile.mkdtemp()), None).default_policy("twinkle")  # its rehearsal
-    env, play = rollout.build_policy(default.rollout_source, song, 1.2)
+    # The nocturne at c = 1 strikes one key twice within a control step (a bounce: key 51
+    # at step 345): the studio's roll lists both, as the performance (and so the MIDI
+    # export) does.
+    song = songs.load("nocturne")
+    default = Library(Path(tempfile.mkdtemp()), None).default_policy("nocturne")  # its rehearsal
+    env, play = rollout.build_policy(default.rollout_source, song, 1.0)
     recorded = [(step, key, velocity) for step, key, velocity, _ in rollout.rollout(env, play).performance.onsets]
     assert max(collections.Counter((s, k) for s, k, _ in recorded).values()) > 1  # the case under test
     session = LiveSession(song, default, None, playing=False)
     try:
-        session.set_intensity(1.2)
+        session.set_intensity(1.0)
         session.restart()
         session.set_playing(False)  # the rest is stepped here (a step the loop took is recorded the same)
         while not session.finished:
