@@ -156,6 +156,20 @@ def test_a_score_with_p_and_f_passages_is_played_softer_and_louder():
     assert np.mean(loud) - np.mean(soft) >= 25, (soft, loud)  # the criterion
 
 
+def test_a_finger_holds_its_key_to_the_written_release_unless_it_is_needed_at_once():
+    # The right index plays C5 (key 51) over steps [30, 40) and D5 (key 53) from step 41,
+    # one step after: it must lift a step early. Its D5 over [41, 50) has nothing after it.
+    song = tiny_song([(36, 0.0, 0.2, 50, 9), (72, 1.5, 2.0, 64, 1), (74, 2.05, 2.5, 64, 1)])
+    env = CantabileEnv(song, TaskConfig())
+    env.reset()
+    held = kinematic.KinematicPianist(env)  # plan 7 on: `Plan.hold_to_release`
+    assert [(s.key, s.onset, s.release) for s in held._by_finger[1]] == [(51, 30, 40), (53, 41, 50)]
+    assert held._lift_steps[1] == [39, 50]
+    assert kinematic.KinematicPianist(env, plan=kinematic.PLANS[6])._lift_steps[1] == [39, 49]  # every note a step early
+    result = rollout.rollout(env, held)
+    assert result.key_states[30:40, 51].sum() >= 8 and result.key_states[49, 53]  # D5 down to its last written step
+
+
 def test_a_chord_place_counts_the_keys_its_hand_still_holds():
     # The right little finger holds C6 (key 63) from 1 s, a stretch; the index adds D5 (key 53) at 1.5 s.
     song = tiny_song([(36, 0.0, 0.2, 50, 9), (84, 1.0, 2.5, 64, 4), (74, 1.5, 2.5, 64, 1)])
