@@ -3,29 +3,49 @@
 A single rollout at c = 1 moves by 0.02-0.05 Note F1 under any change of a setting (a
 strike a step late, or a finger a few millimetres off, sets off the rest of the song
 differently), so a plan is judged on the mean over several intensities, each its own
-deterministic rollout (seed 0, no training). One line per plan, song and fingering:
-Note F1, Onset F1 and Velocity F1, each the mean over the intensities.
+deterministic rollout (seed 0, no training). One line per song and fingering, a cell
+per plan: Note F1, Onset F1 and Velocity F1, each the mean over the intensities. A
+`--variant` is a kept plan with some settings changed (played with that plan's strike
+calibration), the way a new plan is tried before it is kept.
 
-    python scripts/compare_plans.py [--plans 6 7] [--songs twinkle nocturne clair_de_lune]
+    python scripts/compare_plans.py [--plans 6 7] [--variant 6:hold_to_release=2 ...]
+                                    [--songs twinkle nocturne clair_de_lune]
                                     [--intensities 0.8 0.9 1 1.1 1.2] [--fingerings labels ot]
 """
 
 import argparse
+import ast
+import dataclasses
 import sys
 
 import numpy as np
 
 from cantabile_core import kinematic, rollout, songs
+from cantabile_core.env import CantabileEnv, TaskConfig
 
 METRICS = ("note_f1", "onset_f1", "velocity_f1")
 
 
-def mean_scores(plan: int, song, intensities, fingering: str) -> np.ndarray:
+def variant(text: str) -> kinematic.Plan:
+    """'6:hold_to_release=2,hold_depth=0.03': kept plan 6 with those settings."""
+    base, _, changes = text.partition(":")
+    try:
+        plan = kinematic.PLANS[int(base)]
+        settings = dict(item.split("=", 1) for item in changes.split(",")) if changes else {}
+        return dataclasses.replace(plan, **{k.strip(): ast.literal_eval(v.strip()) for k, v in settings.items()})
+    except (KeyError, ValueError, TypeError, SyntaxError) as error:
+        names = ", ".join(f.name for f in dataclasses.fields(kinematic.Plan) if f.name != "version")
+        raise argparse.ArgumentTypeError(f"{text!r}: expected PLAN:SETTING=VALUE,... with PLAN one of "
+                                         f"{sorted(kinematic.PLANS)} and settings among {names} ({error})")
+
+
+def mean_scores(plan: kinematic.Plan, song, intensities, fingering: str) -> np.ndarray:
     """(Note F1, Onset F1, Velocity F1), each averaged over the intensities."""
     rows = []
     for c in intensities:
-        name = "kinematic" if plan == kinematic.PLAN.version else f"kinematic_plan{plan}"
-        env, pianist = rollout.build_policy(name, song, c, fingering=fingering)
+        env = CantabileEnv(song, TaskConfig(intensity=c, fingering=fingering), seed=0)
+        env.reset(seed=0)
+        pianist = kinematic.KinematicPianist(env, plan=plan)
         scores = rollout.rollout(env, pianist, seed=0).metrics(with_audio=False)
         rows.append([scores[m] or 0.0 for m in METRICS])
     return np.mean(rows, axis=0)
@@ -34,18 +54,25 @@ def mean_scores(plan: int, song, intensities, fingering: str) -> np.ndarray:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--plans", type=int, nargs="+", default=sorted(kinematic.PLANS)[-2:], choices=sorted(kinematic.PLANS))
+    parser.add_argument("--variant", type=variant, nargs="+", default=[], metavar="PLAN:SETTING=VALUE,...",
+                        help="a kept plan with settings changed, e.g. 6:hold_to_release=2")
     parser.add_argument("--songs", nargs="+", default=["twinkle", "nocturne", "clair_de_lune"])
     parser.add_argument("--intensities", type=float, nargs="+", default=[0.8, 0.9, 1.0, 1.1, 1.2])
     parser.add_argument("--fingerings", nargs="+", default=["labels"], choices=["labels", "ot"])
     args = parser.parse_args(argv)
     loaded = {name: songs.load(name) for name in args.songs}
+    plans = [(f"plan {p}", kinematic.PLANS[p]) for p in args.plans] + [
+        (f"variant {i + 1}", v) for i, v in enumerate(args.variant)]
+    for i, v in enumerate(args.variant):
+        changed = {k: x for k, x in dataclasses.asdict(v).items() if x != getattr(kinematic.PLANS[v.version], k)}
+        print(f"variant {i + 1}: plan {v.version} with {changed}")
     print(f"mean over c = {', '.join(f'{c:g}' for c in args.intensities)}: Note F1 / Onset F1 / Velocity F1")
     for fingering in args.fingerings:
         for name, song in loaded.items():
             if fingering == "labels" and not song.has_fingering:
                 continue
-            cells = [f"plan {p}: " + " / ".join(f"{x:.3f}" for x in mean_scores(p, song, args.intensities, fingering))
-                     for p in args.plans]
+            cells = [f"{label}: " + " / ".join(f"{x:.3f}" for x in mean_scores(plan, song, args.intensities, fingering))
+                     for label, plan in plans]
             print(f"{name:14s} {fingering:6s} " + "   ".join(cells), flush=True)
     return 0
 

@@ -1,6 +1,8 @@
 """The score-driven pianist (kinematic.py) in the real MuJoCo simulation."""
 
+import dataclasses
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -195,6 +197,24 @@ def test_the_failure_breakdown_accounts_for_every_note():
     assert d["notes"][("on time", "")] == d["metrics"]["matched_onsets"]
     assert sum(d["extra"].values()) <= d["metrics"]["executed_onsets"] - d["metrics"]["matched_onsets"]
     assert "written notes 34" in diagnose_kinematic.report(d)
+    frames = d["frames"]  # every written frame is down or lost to one cause
+    assert frames["down"] + sum(frames[c] for c in diagnose_kinematic.FRAME_CAUSES[:4]) == frames["written"] == 295
+
+
+def test_plans_compare_with_a_setting_changed():
+    import argparse
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import compare_plans
+
+    plan = compare_plans.variant("6:hold_to_release=2,hold_depth=0.03")
+    assert plan == dataclasses.replace(kinematic.PLANS[6], hold_to_release=2, hold_depth=0.03)
+    assert plan.calibration_file == kinematic.PLANS[6].calibration_file  # played on plan 6's calibration
+    with pytest.raises(argparse.ArgumentTypeError, match="hold_depth"):  # names the settings there are
+        compare_plans.variant("6:hold_deep=0.03")
+    with pytest.raises(argparse.ArgumentTypeError, match=re.escape(f"PLAN one of {sorted(kinematic.PLANS)}")):
+        compare_plans.variant("9:hold_depth=0.03")
 
 
 def test_the_thumb_reach_report_covers_each_band_of_a_black_key(capsys):
