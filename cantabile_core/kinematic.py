@@ -600,7 +600,10 @@ class KinematicPianist:
         self.reset()
 
     def _plan_lifts(self) -> List[List[int]]:
-        """Per finger, the step it lifts off each of its strokes (and turns to the next)."""
+        """Per finger, the step it lifts off each of its strokes (and turns to the next).
+        The hand's path (`_plan_forearm`) still counts a key free `release_lead` steps
+        before its release, as every plan did: `hold_to_release` keeps the finger down,
+        not the hand in place (a hand leaving sooner lets go by `hold_reach`)."""
         gap = self.plan.hold_to_release
         struck_at: Dict[int, set] = {}
         for s in self.strokes:

@@ -20,8 +20,9 @@ import sys
 
 import numpy as np
 
-from cantabile_core import kinematic, rollout, songs
+from cantabile_core import kinematic, songs
 from cantabile_core.env import CantabileEnv, TaskConfig
+from tune_kinematic import score  # one rollout of a plan per env (this directory)
 
 METRICS = ("note_f1", "onset_f1", "velocity_f1")
 
@@ -39,16 +40,9 @@ def variant(text: str) -> kinematic.Plan:
                                          f"{sorted(kinematic.PLANS)} and settings among {names} ({error})")
 
 
-def mean_scores(plan: kinematic.Plan, song, intensities, fingering: str) -> np.ndarray:
-    """(Note F1, Onset F1, Velocity F1), each averaged over the intensities."""
-    rows = []
-    for c in intensities:
-        env = CantabileEnv(song, TaskConfig(intensity=c, fingering=fingering), seed=0)
-        env.reset(seed=0)
-        pianist = kinematic.KinematicPianist(env, plan=plan)
-        scores = rollout.rollout(env, pianist, seed=0).metrics(with_audio=False)
-        rows.append([scores[m] or 0.0 for m in METRICS])
-    return np.mean(rows, axis=0)
+def mean_scores(plan: kinematic.Plan, envs) -> np.ndarray:
+    """(Note F1, Onset F1, Velocity F1), each averaged over the envs (one per intensity)."""
+    return np.mean([[scores[m] or 0.0 for m in METRICS] for scores in score(envs, plan).values()], axis=0)
 
 
 def main(argv=None) -> int:
@@ -71,8 +65,8 @@ def main(argv=None) -> int:
         for name, song in loaded.items():
             if fingering == "labels" and not song.has_fingering:
                 continue
-            cells = [f"{label}: " + " / ".join(f"{x:.3f}" for x in mean_scores(plan, song, args.intensities, fingering))
-                     for label, plan in plans]
+            envs = {c: CantabileEnv(song, TaskConfig(intensity=c, fingering=fingering), seed=0) for c in args.intensities}
+            cells = [f"{label}: " + " / ".join(f"{x:.3f}" for x in mean_scores(plan, envs)) for label, plan in plans]
             print(f"{name:14s} {fingering:6s} " + "   ".join(cells), flush=True)
     return 0
 
