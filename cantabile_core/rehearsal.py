@@ -12,9 +12,13 @@ from one performance to the next. Rehearsal at intensity c:
     aim_k(n) = g_cmd(n) + o_k(n),    o_0 = 0
     o_{k+1}(n) = clip(o_k(n) - gain_n (v_k(n) - g_cmd(n)), -limit, limit)
 
-for every stroke n that sounded in its written step at velocity v_k(n). A stroke that was
-sounding on time and is lost after its own correction goes back to the last aim at which
-it sounded, and its gain halves (a different strike can land late). The corrections of
+for every stroke n that sounded in its written step at velocity v_k(n) more than the
+tolerance (6) away from g_cmd(n). A strike already that near is left alone: it scores
+within tau = 8, and correcting it would only change the context of the strikes after it,
+so the performance keeps wandering (at tolerance 2, nocturne's strikes within 8 went 22,
+31, 32, 32, 35, 38, 29, ...; at 6, from the seventh performance on, they stay at 38-41).
+A stroke that was sounding on time and is lost after its own correction goes back to the
+last aim at which it sounded, and its gain halves (a different strike can land late). The corrections of
 the performance that scored best (Note F1 + Onset F1 + Velocity F1, the uncorrected one
 included, so rehearsal never keeps a worse performance than it started from) are kept.
 
@@ -49,13 +53,14 @@ DEFAULT_INTENSITIES = (0.5, 0.75, 1.0, 1.25, 1.5)
 
 @dataclass(frozen=True)
 class Settings:
-    """How a song is rehearsed (the defaults were chosen on nocturne and Clair de Lune:
-    15 performances bring 70-80% of the on-time strikes within 8 of g_cmd)."""
+    """How a song is rehearsed (the defaults were chosen on nocturne and Clair de Lune: at
+    c = 1, the performance kept of 15 has 82-88% of its on-time strikes within 8 of g_cmd
+    on the three songs, `checkpoints/<song>/kinematic_rehearsed/metrics.jsonl`)."""
 
     iterations: int = 15  # performances per intensity, the uncorrected first one included
     gain: float = 0.5  # of the error heard, per performance
     limit: float = 40.0  # largest correction, MIDI velocity
-    tolerance: float = 2.0  # errors this small are left alone
+    tolerance: float = 6.0  # errors this small are left alone (within tau = 8, so they stop moving)
     intensities: Sequence[float] = DEFAULT_INTENSITIES
 
     def __post_init__(self):
@@ -63,6 +68,8 @@ class Settings:
             raise ValueError(f"iterations must be at least 1, got {self.iterations}")
         if not 0 < self.gain <= 1:
             raise ValueError(f"gain must be in (0, 1], got {self.gain}")
+        if not 0 <= self.tolerance < self.limit:
+            raise ValueError(f"tolerance must be at least 0 and below the limit {self.limit:g}, got {self.tolerance:g}")
         if not self.intensities or list(self.intensities) != sorted(set(self.intensities)):
             raise ValueError(f"intensities must be distinct and increasing, got {list(self.intensities)}")
         for c in self.intensities:

@@ -6,9 +6,12 @@ differently), so a plan is judged on the mean over several intensities, each its
 deterministic rollout (seed 0, no training). One line per song and fingering, a cell
 per plan: Note F1, Onset F1 and Velocity F1, each the mean over the intensities. A
 `--variant` is a kept plan with some settings changed (played with that plan's strike
-calibration), the way a new plan is tried before it is kept.
+calibration), the way a new plan is tried before it is kept. A `--checkpoint` (a residual
+or a rehearsal, shipped or a training run's directory) is scored the same way on its own
+song and fingering, beside the plans: how a residual is judged against its base.
 
     python scripts/compare_plans.py [--plans 6 7] [--variant 6:hold_to_release=2 ...]
+                                    [--checkpoint DIR ...]
                                     [--songs twinkle nocturne clair_de_lune]
                                     [--intensities 0.8 0.9 1 1.1 1.2] [--fingerings labels ot]
 """
@@ -20,7 +23,9 @@ import sys
 
 import numpy as np
 
-from cantabile_core import kinematic, songs
+from pathlib import Path
+
+from cantabile_core import checkpoints, kinematic, rollout, songs
 from cantabile_core.env import CantabileEnv, TaskConfig
 from tune_kinematic import score  # one rollout of a plan per env (this directory)
 
@@ -45,16 +50,40 @@ def mean_scores(plan: kinematic.Plan, envs) -> np.ndarray:
     return np.mean([[scores[m] or 0.0 for m in METRICS] for scores in score(envs, plan).values()], axis=0)
 
 
+def checkpoint_scores(directory: Path, song, intensities) -> np.ndarray:
+    """The same means for a checkpoint, one deterministic rollout per intensity."""
+    rows = []
+    for c in intensities:
+        env, policy = rollout.build_policy(directory, song, c)
+        scores = rollout.rollout(env, policy, seed=0).metrics(with_audio=False)
+        rows.append([scores[m] or 0.0 for m in METRICS])
+    return np.mean(rows, axis=0)
+
+
+def existing_checkpoint(text: str) -> Path:
+    path = Path(text)
+    try:
+        checkpoints.read_config(path)
+    except (OSError, ValueError, checkpoints.CheckpointError) as error:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a checkpoint directory (config.json and "
+                                         f"policy.safetensors): {error}")
+    return path
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--plans", type=int, nargs="+", default=sorted(kinematic.PLANS)[-2:], choices=sorted(kinematic.PLANS))
     parser.add_argument("--variant", type=variant, nargs="+", default=[], metavar="PLAN:SETTING=VALUE,...",
                         help="a kept plan with settings changed, e.g. 6:hold_to_release=2")
+    parser.add_argument("--checkpoint", type=existing_checkpoint, nargs="+", default=[], metavar="DIR",
+                        help="a checkpoint directory, scored on its own song and fingering")
     parser.add_argument("--songs", nargs="+", default=["twinkle", "nocturne", "clair_de_lune"])
     parser.add_argument("--intensities", type=float, nargs="+", default=[0.8, 0.9, 1.0, 1.1, 1.2])
     parser.add_argument("--fingerings", nargs="+", default=["labels"], choices=["labels", "ot"])
     args = parser.parse_args(argv)
-    loaded = {name: songs.load(name) for name in args.songs}
+    configs = [(d, checkpoints.read_config(d)) for d in args.checkpoint]
+    names = list(dict.fromkeys(list(args.songs) + [config["song"] for _, config in configs]))
+    loaded = {name: songs.load(name) for name in names}
     plans = [(f"plan {p}", kinematic.PLANS[p]) for p in args.plans] + [
         (f"variant {i + 1}", v) for i, v in enumerate(args.variant)]
     for i, v in enumerate(args.variant):
@@ -67,6 +96,8 @@ def main(argv=None) -> int:
                 continue
             envs = {c: CantabileEnv(song, TaskConfig(intensity=c, fingering=fingering), seed=0) for c in args.intensities}
             cells = [f"{label}: " + " / ".join(f"{x:.3f}" for x in mean_scores(plan, envs)) for label, plan in plans]
+            cells += [f"{d}: " + " / ".join(f"{x:.3f}" for x in checkpoint_scores(d, song, args.intensities))
+                      for d, config in configs if config["song"] == name and config["fingering"] == fingering]
             print(f"{name:14s} {fingering:6s} " + "   ".join(cells), flush=True)
     return 0
 

@@ -217,6 +217,30 @@ def test_plans_compare_with_a_setting_changed():
         compare_plans.variant("9:hold_depth=0.03")
 
 
+def test_a_checkpoint_compares_beside_the_plans(capsys, tmp_path):
+    import argparse
+    import json
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "scripts"))
+    import compare_plans
+
+    rehearsed = root / "checkpoints" / "twinkle" / "kinematic_rehearsed"
+    assert compare_plans.main(["--plans", "7", "--songs", "twinkle", "--intensities", "1",
+                               "--checkpoint", str(rehearsed)]) == 0
+    line = [l for l in capsys.readouterr().out.splitlines() if l.startswith("twinkle")][0]
+    config = json.loads((rehearsed / "config.json").read_text())
+    kept = [r for r in (json.loads(l) for l in (rehearsed / "metrics.jsonl").read_text().splitlines())
+            if r["intensity"] == 1.0][config["rehearsal"]["chosen"]["1.0"]]
+    # its cell is the performance the rehearsal kept at c = 1 (a deterministic replay)
+    assert line.split(f"{rehearsed}: ")[1] == " / ".join(
+        f"{kept[f'eval/{m}']:.3f}" for m in ("note_f1", "onset_f1", "velocity_f1"))
+    assert "plan 7: " in line
+    with pytest.raises(argparse.ArgumentTypeError, match="not a checkpoint directory"):
+        compare_plans.existing_checkpoint(str(tmp_path))
+
+
 def test_the_thumb_reach_report_covers_each_band_of_a_black_key(capsys):
     import sys
     from pathlib import Path

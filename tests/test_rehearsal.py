@@ -7,6 +7,7 @@ import pytest
 
 from cantabile_core import checkpoints, kinematic, rehearsal, rollout, songs
 from cantabile_core.cli import main as cli_main
+from cantabile_core.env import CantabileEnv, TaskConfig
 from conftest import embedded
 
 
@@ -35,6 +36,8 @@ def test_settings_refuse_what_cannot_be_rehearsed():
         rehearsal.Settings(intensities=(1.0, 3.0))
     with pytest.raises(ValueError, match="iterations"):
         rehearsal.Settings(iterations=0)
+    with pytest.raises(ValueError, match="tolerance must be at least 0"):
+        rehearsal.Settings(tolerance=-1)
 
 
 @pytest.fixture(scope="module")
@@ -52,12 +55,37 @@ def test_rehearsal_brings_more_strikes_within_8_of_their_velocity(rehearsed):
     _, result, _ = rehearsed
     first, second = result.history
     assert first["performance"] == 0 and second["performance"] == 1
-    # Measured (plan 7): 14 of 27 on-time strikes within 8 of g_cmd uncorrected, 19 of 26 after one correction.
-    assert second["within_8"] >= first["within_8"] + 3
+    # Measured (plan 7, tolerance 6): 14 of 27 on-time strikes within 8 of g_cmd uncorrected, 16 of 26
+    # after one correction (tolerance 2 gave 19, and then wandered: 16, 17, 19, 18, ...).
+    assert second["within_8"] > first["within_8"]
     assert second["velocity_f1"] > first["velocity_f1"]
     assert result.chosen == {1.0: 1}
     assert np.any(result.rehearsal.offsets != 0)
     assert np.all(np.abs(result.rehearsal.offsets) <= rehearsal.Settings().limit)
+
+
+def test_a_correction_moves_only_the_strikes_heard_beyond_the_tolerance(rehearsed):
+    """After one performance each on-time stroke aims off g_cmd by -gain x its error, unless
+    that error was within the tolerance: a strike already near its velocity is left alone,
+    so it stops changing the context of the strikes after it."""
+    song, result, _ = rehearsed
+    settings = rehearsal.Settings()
+    env = CantabileEnv(song, TaskConfig(intensity=1.0), seed=0)
+    env.reset(seed=0)
+    pianist = kinematic.KinematicPianist(env)
+    rollout.rollout(env, pianist, seed=0)
+    errors = rehearsal.stroke_errors(pianist, env, 1.0)
+    assert result.chosen == {1.0: 1}  # so the kept offsets are those of the first correction
+    kept = dict(zip((tuple(int(x) for x in row) for row in result.rehearsal.strokes), result.rehearsal.offsets[0]))
+    left_alone = [k for k, e in errors.items() if e is not None and abs(e) <= settings.tolerance]
+    corrected = [k for k, e in errors.items() if e is not None and abs(e) > settings.tolerance]
+    assert left_alone and corrected
+    for k in left_alone:
+        assert kept[k] == 0.0
+    for k in corrected:
+        assert kept[k] == pytest.approx(np.clip(-settings.gain * errors[k], -settings.limit, settings.limit))
+    unheard = [k for k, e in errors.items() if e is None]
+    assert all(kept[k] == 0.0 for k in unheard)
 
 
 def test_a_rehearsal_checkpoint_replays_the_performance_it_kept(rehearsed):
@@ -93,6 +121,8 @@ def test_a_rehearsal_refuses_another_calibration_and_another_song(rehearsed, tmp
 def test_cli_rehearse_names_bad_intensities(capsys, tmp_path):
     assert cli_main(["rehearse", "--song", "twinkle", "--intensities", "1.5", "1.0", "--out", str(tmp_path)]) == 2
     assert "distinct and increasing" in capsys.readouterr().err
+    assert cli_main(["rehearse", "--song", "twinkle", "--tolerance", "-1", "--out", str(tmp_path)]) == 2
+    assert "tolerance must be at least 0" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
 
 
@@ -116,3 +146,4 @@ def test_cli_help_names_the_default_settings():
     helps = {a.dest: a.help for a in sub._actions}
     assert f"default {rehearsal.Settings().iterations}," in helps["iterations"]
     assert "default " + " ".join(f"{c:g}" for c in rehearsal.Settings().intensities) in helps["intensities"]
+    assert f"default {rehearsal.Settings().tolerance:g}," in helps["tolerance"]

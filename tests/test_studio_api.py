@@ -55,16 +55,18 @@ def midi_bytes(notes=((60, 0.0, 0.5),)) -> bytes:
     return buf.getvalue()
 
 
-def test_state_and_roll(client):
+def test_state_and_roll(client, studio):
     time.sleep(1.0)
     state = client.get("/api/state").json()
     # Nobody has pressed Play yet: the performance waits at its first step for a viewer.
     assert state["waiting"] and state["step"] == 0 and not state["playing"]
     assert client.post("/api/control", json={"action": "play"}).json()["waiting"] is False
     assert state["song"] == "twinkle" and state["steps"] == 158
-    # Only twinkle's rehearsal ships (the score-driven pianist, its strikes corrected, no
-    # network), and its Note F1 is the highest: it plays by default.
-    assert state["policy"] == "shipped:kinematic_rehearsed" and state["has_policy"]
+    # Twinkle's rehearsal ships (the score-driven pianist, its strikes corrected, no network),
+    # and it is offered; the kinematic pianist's Note F1 is the higher (0.890 against 0.888,
+    # note_f1.json), so the kinematic pianist plays by default.
+    assert state["policy"] == "kinematic" and state["has_policy"]
+    assert "shipped:kinematic_rehearsed" in [p["id"] for p in studio.library.as_dicts("twinkle")]
     roll = client.get("/api/roll").json()
     assert len(roll["notes"]) == 34 and all(n["target"] == n["written"] for n in roll["notes"])
 
@@ -177,7 +179,7 @@ def test_no_request_path_reaches_the_filesystem(client):
 def test_exports_are_named_and_valid(client):
     r = client.get("/api/export/midi")
     assert r.status_code == 200 and r.content[:4] == b"MThd"
-    assert 'filename="twinkle_shipped_kinematic_rehearsed_c' in r.headers["content-disposition"]  # the default policy
+    assert 'filename="twinkle_kinematic_c' in r.headers["content-disposition"]  # the default policy
     r = client.get("/api/export/wav")
     assert r.status_code == 200 and r.content[:4] == b"RIFF"
 
@@ -381,17 +383,17 @@ def test_video_export_input_is_checked(client):
 
 
 def test_the_live_performance_shows_every_strike_the_rollout_records():
-    # The nocturne at c = 1 strikes one key twice within a control step (a bounce: key 51
-    # at step 345): the studio's roll lists both, as the performance (and so the MIDI
-    # export) does.
+    # The kinematic pianist (plan 7) plays the nocturne at c = 1.5 striking a key twice
+    # within a control step four times (bounces, e.g. key 58 at step 343): the studio's roll
+    # lists both strikes, as the performance (and so the MIDI export) does.
     song = songs.load("nocturne")
-    default = Library(Path(tempfile.mkdtemp()), None).default_policy("nocturne")  # its rehearsal
-    env, play = rollout.build_policy(default.rollout_source, song, 1.0)
+    pianist = Library(Path(tempfile.mkdtemp()), None).policy("nocturne", "kinematic")
+    env, play = rollout.build_policy(pianist.rollout_source, song, 1.5)
     recorded = [(step, key, velocity) for step, key, velocity, _ in rollout.rollout(env, play).performance.onsets]
     assert max(collections.Counter((s, k) for s, k, _ in recorded).values()) > 1  # the case under test
-    session = LiveSession(song, default, None, playing=False)
+    session = LiveSession(song, pianist, None, playing=False)
     try:
-        session.set_intensity(1.0)
+        session.set_intensity(1.5)
         session.restart()
         session.set_playing(False)  # the rest is stepped here (a step the loop took is recorded the same)
         while not session.finished:
@@ -473,7 +475,8 @@ def test_listing_policies_reads_no_weights(tmp_path, monkeypatch):
     monkeypatch.setattr(checkpoints, "load_file", lambda path, *a, **k: read.append(path) or real(path, *a, **k))
     studio = Studio("nocturne", tmp_path)
     try:
-        assert len(read) == 1, f"the start read {read}"  # the default policy's weights, once
+        # the default policy's weights, once; none where it is the kinematic pianist (nocturne's now)
+        assert len(read) == (studio.session.policy_entry.path is not None), f"the start read {read}"
         read.clear()
         client = TestClient(create_app(studio, PORT), base_url=BASE)
         policies = client.get("/api/state").json()["policies"]

@@ -48,6 +48,8 @@ def add_commands(sub) -> None:
     p.add_argument("--intensities", type=positive_number, nargs="+", default=None,
                    help="the intensities c to rehearse at, increasing (default 0.5 0.75 1 1.25 1.5); between "
                         "them the corrections are interpolated")
+    p.add_argument("--tolerance", type=float, default=None,
+                   help="errors this small (MIDI velocity) are left alone (default 6, rehearsal.Settings)")
     p.add_argument("--fingering", choices=("auto", "labels", "ot"), default="auto",
                    help="the score's labels, or discovered (default: labels if the song has them)")
     p.add_argument("--quiet", action="store_true", help="do not print a line per performance")
@@ -102,7 +104,8 @@ def cmd_rehearse(args) -> int:
 
     song = load_song(args.song)
     try:
-        given = {"iterations": args.iterations, "intensities": tuple(args.intensities) if args.intensities else None}
+        given = {"iterations": args.iterations, "tolerance": args.tolerance,
+                 "intensities": tuple(args.intensities) if args.intensities else None}
         settings = rehearsal.Settings(**{k: v for k, v in given.items() if v is not None})
     except ValueError as error:
         raise UsageError(str(error)) from None
