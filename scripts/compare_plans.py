@@ -20,10 +20,9 @@ import argparse
 import ast
 import dataclasses
 import sys
+from pathlib import Path
 
 import numpy as np
-
-from pathlib import Path
 
 from cantabile_core import checkpoints, kinematic, rollout, songs
 from cantabile_core.env import CantabileEnv, TaskConfig
@@ -45,19 +44,23 @@ def variant(text: str) -> kinematic.Plan:
                                          f"{sorted(kinematic.PLANS)} and settings among {names} ({error})")
 
 
+def means(per_intensity) -> np.ndarray:
+    """(Note F1, Onset F1, Velocity F1), each averaged over the rollouts' metrics."""
+    return np.mean([[scores[m] or 0.0 for m in METRICS] for scores in per_intensity], axis=0)
+
+
 def mean_scores(plan: kinematic.Plan, envs) -> np.ndarray:
-    """(Note F1, Onset F1, Velocity F1), each averaged over the envs (one per intensity)."""
-    return np.mean([[scores[m] or 0.0 for m in METRICS] for scores in score(envs, plan).values()], axis=0)
+    """A plan's means over the envs (one per intensity)."""
+    return means(score(envs, plan).values())
 
 
 def checkpoint_scores(directory: Path, song, intensities) -> np.ndarray:
-    """The same means for a checkpoint, one deterministic rollout per intensity."""
-    rows = []
+    """A checkpoint's means: one deterministic rollout per intensity, in the env its config names."""
+    runs = []
     for c in intensities:
         env, policy = rollout.build_policy(directory, song, c)
-        scores = rollout.rollout(env, policy, seed=0).metrics(with_audio=False)
-        rows.append([scores[m] or 0.0 for m in METRICS])
-    return np.mean(rows, axis=0)
+        runs.append(rollout.rollout(env, policy, seed=0).metrics(with_audio=False))
+    return means(runs)
 
 
 def existing_checkpoint(text: str) -> Path:

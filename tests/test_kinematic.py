@@ -1,16 +1,25 @@
 """The score-driven pianist (kinematic.py) in the real MuJoCo simulation."""
 
+import argparse
 import dataclasses
+import importlib
 import json
 import re
-from pathlib import Path
+import sys
 
 import numpy as np
 import pytest
 
 from cantabile_core import kinematic, rollout, songs
 from cantabile_core.env import CantabileEnv, TaskConfig
-from conftest import tiny_song
+from conftest import ROOT, tiny_song
+
+
+def script(name: str):
+    """A module of scripts/, imported as the scripts import each other (from that directory)."""
+    if str(ROOT / "scripts") not in sys.path:
+        sys.path.insert(0, str(ROOT / "scripts"))
+    return importlib.import_module(name)
 
 
 @pytest.fixture(scope="module")
@@ -187,10 +196,7 @@ def test_a_chord_place_counts_the_keys_its_hand_still_holds():
 
 
 def test_the_failure_breakdown_accounts_for_every_note():
-    import sys
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    import diagnose_kinematic
+    diagnose_kinematic = script("diagnose_kinematic")
 
     d = diagnose_kinematic.diagnose("twinkle")
     assert sum(d["notes"].values()) == d["strokes"] == 34
@@ -202,11 +208,7 @@ def test_the_failure_breakdown_accounts_for_every_note():
 
 
 def test_plans_compare_with_a_setting_changed():
-    import argparse
-    import sys
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    import compare_plans
+    compare_plans = script("compare_plans")
 
     plan = compare_plans.variant("6:hold_to_release=2,hold_depth=0.03")
     assert plan == dataclasses.replace(kinematic.PLANS[6], hold_to_release=2, hold_depth=0.03)
@@ -218,15 +220,8 @@ def test_plans_compare_with_a_setting_changed():
 
 
 def test_a_checkpoint_compares_beside_the_plans(capsys, tmp_path):
-    import argparse
-    import json
-    import sys
-    from pathlib import Path
-    root = Path(__file__).resolve().parents[1]
-    sys.path.insert(0, str(root / "scripts"))
-    import compare_plans
-
-    rehearsed = root / "checkpoints" / "twinkle" / "kinematic_rehearsed"
+    compare_plans = script("compare_plans")
+    rehearsed = ROOT / "checkpoints" / "twinkle" / "kinematic_rehearsed"
     assert compare_plans.main(["--plans", "7", "--songs", "twinkle", "--intensities", "1",
                                "--checkpoint", str(rehearsed)]) == 0
     line = [l for l in capsys.readouterr().out.splitlines() if l.startswith("twinkle")][0]
@@ -242,10 +237,7 @@ def test_a_checkpoint_compares_beside_the_plans(capsys, tmp_path):
 
 
 def test_the_thumb_reach_report_covers_each_band_of_a_black_key(capsys):
-    import sys
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    import thumb_reach
+    thumb_reach = script("thumb_reach")
 
     assert thumb_reach.main(["--points", "3", "--ty", "0.06"]) == 0
     out = capsys.readouterr().out
@@ -321,7 +313,7 @@ def test_a_shipped_residual_replays_on_the_plan_it_learnt_on_and_an_unknown_plan
 
     plans = {}
     for song in ("nocturne", "clair_de_lune"):
-        ckpt = checkpoints.load_checkpoint(Path(__file__).resolve().parents[1] / "checkpoints" / song / "residual_kinematic")
+        ckpt = checkpoints.load_checkpoint(ROOT / "checkpoints" / song / "residual_kinematic")
         base = ckpt.config["residual"]["base"]
         env = CantabileEnv(songs.load(song), checkpoints.task_config(ckpt.config, 1.0))
         policy = checkpoints.load_policy(ckpt, env)
