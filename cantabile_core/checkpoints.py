@@ -209,6 +209,12 @@ def build_actor(config: dict, tensors: Dict[str, torch.Tensor], prefix: str, res
     return actor
 
 
+def fingering_of(config: dict) -> str:
+    """'ot' for a policy trained with the song's labels hidden (its config says "ot ..."),
+    else 'labels': the fingering its observation showed."""
+    return "ot" if str(config.get("fingering", "")).startswith("ot") else "labels"
+
+
 def task_config(config: dict, intensity: float = 1.0):
     """The TaskConfig a checkpoint's policy plays in, at a fixed intensity.
 
@@ -217,7 +223,7 @@ def task_config(config: dict, intensity: float = 1.0):
     plays with `fingering="ot"` even where the song has labels.
     """
     task = {**config["task"], "intensity": intensity, "intensity_randomization": False}
-    if str(config.get("fingering", "")).startswith("ot"):
+    if fingering_of(config) == "ot":
         task["fingering"] = "ot"
     return TaskConfig(**task)
 

@@ -232,6 +232,12 @@ def test_a_checkpoint_compares_beside_the_plans(capsys, tmp_path):
     assert line.split(f"{rehearsed}: ")[1] == " / ".join(
         f"{kept[f'eval/{m}']:.3f}" for m in ("note_f1", "onset_f1", "velocity_f1"))
     assert "plan 7: " in line
+    # A policy trained with the labels hidden is scored on the "ot" line, though only labels were asked for.
+    hidden = ROOT / "checkpoints" / "nocturne" / "e2e_ot"
+    assert compare_plans.main(["--plans", "7", "--songs", "nocturne", "--intensities", "1", "--checkpoint", str(hidden)]) == 0
+    lines = {tuple(l.split()[:2]): l for l in capsys.readouterr().out.splitlines() if l.startswith("nocturne")}
+    assert set(lines) == {("nocturne", "labels"), ("nocturne", "ot")}
+    assert f"{hidden}: " in lines["nocturne", "ot"] and str(hidden) not in lines["nocturne", "labels"]
     with pytest.raises(argparse.ArgumentTypeError, match="not a checkpoint directory"):
         compare_plans.existing_checkpoint(str(tmp_path))
 
