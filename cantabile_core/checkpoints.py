@@ -81,6 +81,13 @@ def rehearsal_tensors(rehearsal: "kinematic.Rehearsal") -> Dict[str, torch.Tenso
     return {name: torch.as_tensor(np.asarray(a)) for name, a in zip(REHEARSAL_TENSORS, arrays)}
 
 
+def rehearsed_fingering(config: dict) -> str:
+    """How a rehearsal's pianist fingers the score: the fingering it rehearsed with
+    (`kinematic.FINGERINGS`; its choice of labels or refingered is in its config)."""
+    fingering = str(config.get("fingering", "auto"))
+    return fingering if fingering in kinematic.FINGERINGS else "auto"
+
+
 def rehearsed_pianist(env, config: dict, tensors: Dict[str, torch.Tensor]):
     """The kinematic pianist a rehearsal checkpoint describes, for `env`."""
     missing = [name for name in REHEARSAL_TENSORS if name not in tensors]
@@ -90,7 +97,7 @@ def rehearsed_pianist(env, config: dict, tensors: Dict[str, torch.Tensor]):
     env.reset()
     try:
         rehearsal = kinematic.Rehearsal(*(tensors[name].numpy() for name in REHEARSAL_TENSORS))
-        return kinematic.KinematicPianist(env, plan=plan, rehearsal=rehearsal)
+        return kinematic.KinematicPianist(env, plan=plan, rehearsal=rehearsal, fingering=rehearsed_fingering(config))
     except ValueError as error:
         raise CheckpointError(f"this rehearsal cannot play {env.song.name!r}: {error}; rehearse it again "
                               "(cantabile rehearse)") from None

@@ -137,10 +137,12 @@ def untrained_rollout(song, name: str, intensity: float = 1.0, fingering: str = 
 
 
 def evaluate_untrained(song, name: str, fingering: str = "auto", taus: Optional[Sequence[float]] = None) -> Dict:
-    """A table row for an untrained policy: `kinematic` with the song's labels, `kinematic_ot`
-    with fingering discovered (labels hidden)."""
+    """A table row for an untrained policy: `kinematic` with the song's labels,
+    `kinematic_refingered` with the labels' hands and fingers planned for this hand,
+    `kinematic_ot` with fingering discovered (labels hidden)."""
     result, env = untrained_rollout(song, name, fingering=fingering)
-    label = name + ("_ot" if env.task.fingering_mode == "ot" and song.has_fingering else "")
+    label = name + ("_ot" if env.task.fingering_mode == "ot" and song.has_fingering else "") \
+        + ("_refingered" if fingering == "refingered" else "")
     row = {"checkpoint": None, "method": label, "policy": name, "fingering": fingering, "train_steps": 0,
            "seed": 0, **result.metrics()}
     ref = metrics.onsets_of(metrics.notes_of(result.reference_midi()))

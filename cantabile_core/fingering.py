@@ -78,17 +78,21 @@ def ot_reward(distances: Sequence[float]) -> float:
 # sounding keys: a beam search over the hand's chords with the cost, in frames (steps),
 #
 #   cost = sum_{n left out} frames(n) + MISS_FRACTION * sum_{n: |dev(n)| > reach} frames(n)
-#          + MOVE * sum_i |place_i - place_{i-1}|
+#          + MOVE * sum_i |place_i - place_{i-1}|  [+ COLLIDE * sum_i overlap_i]
 #
 # where a chord's place (the hand's shift across the keys) is the mean of key y less finger
 # offset over the keys it sounds, its own and those still held (how the kinematic pianist
-# places its hand), and dev(n) is a key's distance from where its finger then sits.
+# places its hand), and dev(n) is a key's distance from where its finger then sits. When
+# the other hand's path is given (`plan_hand(..., keep_clear=...)`), overlap_i is how far
+# chord i's place comes nearer to it, while the hand holds that place, than the forearms
+# allow (they are 15 cm wide and stop each other: a hand stopped short misses its keys).
 
 MISS_FRACTION = 0.65  # of a stroke's frames lost when it is beyond the reach: about a third sound (37%)
 MOVE = 20.0  # frames per metre a hand slides between chords: of two plans otherwise equal, the stiller one
 HAND_SPAN = 0.165  # m: an octave (7 white keys x 23.5 mm); wider chords are split between the hands
 BEAM = 48  # partial plans kept per chord
 OVERLOAD = 1000.0  # frames per key beyond five, or per metre beyond HAND_SPAN, that one hand is given
+COLLIDE = 20000.0  # frames per metre a hand's place overlaps the other's: 1 cm costs more than any note
 
 
 @dataclass(frozen=True)
@@ -130,11 +134,15 @@ def _unroll(chain) -> List[tuple]:
 
 
 def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarray, hand: HandModel,
-              beam: int = BEAM) -> List[Optional[int]]:
+              beam: int = BEAM, keep_clear: Optional[Tuple[np.ndarray, int]] = None) -> List[Optional[int]]:
     """The finger (0-4) that plays each of one hand's notes, or None for a note the hand
     leaves out, losing the fewest frames (the cost above). Fingers keep their order
     across the keys, the keys still held included (no finger crosses another), a finger
-    holding a key takes no other, and no finger in `hand.no_black` gets a black key."""
+    holding a key takes no other, and no finger in `hand.no_black` gets a black key.
+
+    `keep_clear` = (limit, side): per control step, the nearest place this hand may take
+    beside the other hand (from the other's planned path), with side +1 when this hand's
+    place must stay at or above it (the right hand), -1 at or below (the left)."""
     offsets = [float(x) for x in hand.offsets]
     across = sorted(range(5), key=lambda f: offsets[f])  # fingers in the order key y grows
     y = [float(key_y[n.key]) for n in notes]
@@ -143,7 +151,13 @@ def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarra
     # A partial plan: (cost, place, held (note, finger) pairs, its (note, finger) pairs as a chain);
     # the hand starts where its offsets were measured, place 0.
     plans = [(0.0, 0.0, (), None)]
-    for onset, new in _chords(notes, key_y):
+    chords = _chords(notes, key_y)
+    for c_index, (onset, new) in enumerate(chords):
+        if keep_clear is not None:  # the nearest the other hand comes while this chord's place is held
+            limit, side = keep_clear
+            until = chords[c_index + 1][0] if c_index + 1 < len(chords) else onset + 1
+            during = limit[min(onset, len(limit) - 1) : max(until, onset + 1)]
+            nearest = side * float((side * during).max()) if len(during) else None
         expanded = {}
         for cost, place, held, played in plans:
             held = tuple((i, f) for i, f in held if notes[i].release > onset)
@@ -166,6 +180,8 @@ def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarra
                         here = sum(y[i] - offsets[f] for i, f in sounding) / len(sounding)
                         far = sum(frames[i] for i, f in pairs if abs(y[i] - offsets[f] - here) > hand.reach)
                         c = cost + left_out + MISS_FRACTION * far + MOVE * abs(here - place)
+                        if keep_clear is not None and nearest is not None:
+                            c += COLLIDE * max(0.0, side * (nearest - here))
                         key = (round(here, 3), tuple(sorted(sounding)))
                         if key not in expanded or expanded[key][0] > c:
                             expanded[key] = (c, here, sounding, (pairs, played))

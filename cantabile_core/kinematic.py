@@ -3,10 +3,12 @@
 A base policy that needs no training. At every 50 ms control step it
 
 1. **plans** where each of the ten fingertips should be, from the score and its
-   fingering: the score's labels (`strokes_from_labels`), or for a score without them
-   one planned for this hand (`strokes_planned`: each note to a hand, then to the finger
-   that loses the fewest frames of sounding keys, a thumb never on a black key; plans 2
-   and 3 used RP1M's nearest-fingertip assignment, `strokes_discovered`):
+   fingering: the score's labels (`strokes_from_labels`); the labels' hands with the
+   fingers planned for this hand (`refingered`, `KinematicPianist._strokes_refingered`,
+   which a rehearsal chooses where it plays the song better); or for a score without
+   labels one planned for this hand (`strokes_planned`: each note to a hand, then to the
+   finger that loses the fewest frames of sounding keys, a thumb never on a black key;
+   plans 2 and 3 used RP1M's nearest-fingertip assignment, `strokes_discovered`):
    * a finger whose next note is near waits above that key, at the height its strike
      falls from;
    * at the written onset it is driven through the key, with a strike (that height,
@@ -540,6 +542,15 @@ class HandIK:
 
 # --- The pianist ------------------------------------------------------------------------
 
+# How the pianist fingers a score: its labels; the labels' choice of hand with the fingers
+# planned for this hand (`KinematicPianist._strokes_refingered`); planned without the labels
+# (`strokes_planned`, the labels hidden); auto: the labels where the score has them.
+FINGERINGS = ("auto", "labels", "refingered", "ot")
+# m across the keys: the two forearms touch when their bodies come within 0.149 m of each
+# other (measured: 0.1487-0.1495 m at contact in Clair de Lune's labelled performance,
+# never nearer), and a hand stopped there misses its keys; planned hands keep 5 mm more.
+FOREARM_CLEARANCE = 0.155
+
 
 class KinematicPianist:
     """A policy(observation) -> action that plays the env's song from its score.
@@ -563,11 +574,15 @@ class KinematicPianist:
         self._key_geometry(physics)
         self._rest(physics)
         targets = self.task.targets
+        if fingering not in FINGERINGS:
+            raise ValueError(f"unknown fingering {fingering!r}; valid: {', '.join(FINGERINGS)}")
         mode = fingering
         if mode == "auto":
             mode = self.task.fingering_mode if self.task.fingering_mode in ("labels", "ot") else "ot"
         if mode == "labels":
             self.strokes = strokes_from_labels(targets)
+        elif mode == "refingered":
+            self.strokes = self._strokes_refingered(targets)
         elif self.plan.finger_reach is not None:
             self.strokes = strokes_planned(targets, self.key_points, self.key_is_black, self.press_offsets, self.plan.finger_reach)
         else:
@@ -679,8 +694,40 @@ class KinematicPianist:
             self.tx_sign.append(float(np.sign(np.mean(data.site_xpos[ik.site_ids, 1] - y0))))
             ik.apply(data.qpos, -np.eye(ik.n)[ik.forearm_tx] * 0.01)
         self.rest_tx = [float(ik.coordinates(physics.data.qpos)[ik.forearm_tx]) for ik in self.ik]
+        # Each forearm's place across the keys at rest (where a hand shift of 0 puts it).
+        self.rest_forearm_y = [float(physics.bind(ik.hand.root_body).xpos[1]) for ik in self.ik]
 
-    def _plan_forearm(self, steps: int) -> np.ndarray:
+    def _strokes_refingered(self, targets) -> List[Stroke]:
+        """The score's labels choose the hand of every note; the fingers within each hand are
+        planned for this hand, as for a score without labels (`fingering.plan_hand`, with
+        the plan's `finger_reach`, a thumb never on a black key, notes it cannot play left
+        out). A score's fingering is written for a human hand: on nocturne the labels give
+        9 notes to a thumb on a black key and ask 47 strokes of a fingertip beyond its reach.
+        The left hand is planned first (its leaps are the longer), then the right hand kept
+        `FOREARM_CLEARANCE` clear of the left's path (`fingering.COLLIDE`): fingered freely,
+        Clair de Lune's hands would be planned into each other in 679 of its 748 steps."""
+        if self.plan.finger_reach is None:
+            raise ValueError(f"plan {self.plan.version} has no fingering for this hand (finger_reach); "
+                             f"refingered needs plan 4 or later")
+        labels = strokes_from_labels(targets)
+        key_y = self.key_points[:, 1]
+        strokes: List[Stroke] = []
+        for hand in (1, 0):
+            mine = [s for s in labels if (s.finger >= 5) == bool(hand)]
+            notes = [fingering_lib.HandNote(s.key, s.onset, s.release) for s in mine]
+            model = fingering_lib.HandModel(tuple(self.press_offsets[5 * hand : 5 * hand + 5, 1]), self.plan.finger_reach,
+                                            no_black=(0,))
+            keep_clear = None
+            if hand == 0:  # the right hand's place (its shift) stays clear of the left forearm's path
+                left = (self._plan_forearm(targets.steps, strokes)[1, :, 0] - self.rest_tx[1]) * self.tx_sign[1]
+                limit = left + self.rest_forearm_y[1] + FOREARM_CLEARANCE - self.rest_forearm_y[0]
+                keep_clear = (limit, 1)
+            fingers = fingering_lib.plan_hand(notes, key_y, self.key_is_black, model, keep_clear=keep_clear)
+            strokes += [Stroke(5 * hand + f, s.key, s.onset, s.release, s.velocity)
+                        for s, f in zip(mine, fingers) if f is not None]
+        return sorted(strokes, key=lambda s: (s.onset, s.key))
+
+    def _plan_forearm(self, steps: int, strokes: Optional[Sequence[Stroke]] = None) -> np.ndarray:
         """(2, steps, 2): where each hand's forearm (tx, ty) should be at each step (after
         HandelBot's scripted wrist path). A chord's place is the mean of (key y - the
         finger's place y) over the keys the hand sounds at its onset (the chord's, and those
@@ -689,11 +736,11 @@ class KinematicPianist:
         any of its keys is held, then glides (a cosine ramp) to the next chord's place,
         arriving `arrive_early` steps before it;
         it leaves no later than `travel_steps` before the next chord, so a held key is let go
-        for a leap rather than the leap arriving late."""
+        for a leap rather than the leap arriving late. `strokes`: the pianist's own when None."""
         plan = np.zeros((2, steps, 2))
         for hand in (0, 1):
             chords: Dict[int, List[Stroke]] = {}
-            for s in self.strokes:
+            for s in self.strokes if strokes is None else strokes:
                 if (s.finger >= 5) == bool(hand):
                     chords.setdefault(s.onset, []).append(s)
             times = sorted(chords)

@@ -22,6 +22,14 @@ last aim at which it sounded, and its gain halves (a different strike can land l
 the performance that scored best (Note F1 + Onset F1 + Velocity F1, the uncorrected one
 included, so rehearsal never keeps a worse performance than it started from) are kept.
 
+Before it corrects anything, a rehearsal of a score with fingering labels chooses how to
+finger it by playing it: with the labels, and with the labels' hands but fingers planned
+for this hand (`kinematic.KinematicPianist._strokes_refingered`), once each, uncorrected,
+at every intensity it rehearses; the fingering with the better mean score (the same
+score) is the one it rehearses and replays. On nocturne the refingered one sounds 97 of
+117 notes against the labels' 117 and scores higher (Note F1 0.693 against 0.637 at
+c = 1); on twinkle and Clair de Lune the labels do.
+
 Rehearsing at a few intensities and interpolating between them (`kinematic.Rehearsal`)
 lets the intensity command move freely at run time. No network and no reward are
 involved: a rehearsal is N rollouts of the score-driven pianist, minutes of simulation.
@@ -37,7 +45,7 @@ import platform
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -82,7 +90,8 @@ class Result:
     history: List[dict] = field(default_factory=list)  # one row per performance
     chosen: Dict[float, int] = field(default_factory=dict)  # intensity -> the performance kept
     env_steps: int = 0
-    fingering: str = ""
+    fingering: str = ""  # the pianist's (`kinematic.FINGERINGS`): the one it rehearsed with
+    fingerings: Dict[str, Optional[float]] = field(default_factory=dict)  # each fingering tried -> its mean score uncorrected (None: no choice)
     plan: Optional[kinematic.Plan] = None  # the plan it rehearsed on, and replays on
     settings: Optional[Settings] = None  # how
     env_spec: Optional[dict] = None  # the env it played in (`checkpoints.env_spec`)
@@ -100,21 +109,59 @@ def stroke_errors(pianist: kinematic.KinematicPianist, env: CantabileEnv, intens
     return errors
 
 
+def score(metrics: dict) -> float:
+    """What a rehearsal keeps the best of: Note F1 + Onset F1 + Velocity F1."""
+    return metrics["note_f1"] + metrics["onset_f1"] + (metrics["velocity_f1"] or 0.0)
+
+
+def _envs(song, intensities, fingering: str) -> Dict[float, CantabileEnv]:
+    task_fingering = "labels" if fingering == "refingered" else fingering
+    envs = {}
+    for c in intensities:
+        envs[c] = CantabileEnv(song, TaskConfig(intensity=c, fingering=task_fingering), seed=0)
+        envs[c].reset(seed=0)
+    return envs
+
+
+def choose_fingering(song, settings: Settings, plan: kinematic.Plan,
+                     fingering: str = "auto") -> Tuple[Dict[str, Optional[float]], int]:
+    """Each fingering a rehearsal may use, with its mean score (`score`) over one
+    uncorrected performance at each of the settings' intensities, and the env steps that
+    took: for a score with labels and `fingering` auto, the labels and refingered; else
+    `fingering` alone, unscored (None)."""
+    if fingering not in kinematic.FINGERINGS:
+        raise ValueError(f"unknown fingering {fingering!r}; valid: {', '.join(kinematic.FINGERINGS)}")
+    if fingering != "auto":
+        return {fingering: None}, 0
+    envs = _envs(song, settings.intensities, "auto")
+    if next(iter(envs.values())).task.fingering_mode != "labels":
+        return {"ot": None}, 0
+    scores, steps = {}, 0
+    for candidate in ("labels", "refingered"):
+        played = [rollout.rollout(env, kinematic.KinematicPianist(env, plan=plan, fingering=candidate), seed=0)
+                  for env in envs.values()]
+        steps += sum(p.steps for p in played)
+        scores[candidate] = float(np.mean([score(p.metrics(with_audio=False)) for p in played]))
+    return scores, steps
+
+
 def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", plan: Optional[kinematic.Plan] = None,
              on_performance: Optional[Callable[[dict], None]] = None) -> Result:
-    """Rehearses `song` at each of the settings' intensities; `on_performance(row)` sees
-    each performance's scores as it is played."""
+    """Rehearses `song` at each of the settings' intensities, with the fingering that
+    plays it best uncorrected (`choose_fingering`) when `fingering` is auto;
+    `on_performance(row)` sees each performance's scores as it is played."""
     plan = plan or kinematic.PLAN
     result = Result(rehearsal=None, plan=plan, settings=settings)
+    result.fingerings, result.env_steps = choose_fingering(song, settings, plan, fingering)
+    result.fingering = max(result.fingerings, key=lambda f: result.fingerings[f] or 0.0)
+    envs = _envs(song, settings.intensities, result.fingering)
     strokes = None
     offsets = []
     for c in settings.intensities:
-        env = CantabileEnv(song, TaskConfig(intensity=c, fingering=fingering), seed=0)
-        env.reset(seed=0)
-        pianist = kinematic.KinematicPianist(env, plan=plan)
+        env = envs[c]
+        pianist = kinematic.KinematicPianist(env, plan=plan, fingering=result.fingering)
         if strokes is None:
             strokes = np.array([(s.finger, s.onset, s.key) for s in pianist.strokes], dtype=np.int64).reshape(-1, 3)
-            result.fingering = pianist.fingering_mode
             result.env_spec = checkpoints.env_spec(env)
         keys = [tuple(int(x) for x in row) for row in strokes]
         aim = {k: 0.0 for k in keys}
@@ -136,9 +183,9 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
             result.history.append(row)
             if on_performance is not None:
                 on_performance(row)
-            score = scores["note_f1"] + scores["onset_f1"] + (scores["velocity_f1"] or 0.0)
-            if best is None or score > best[0]:
-                best = (score, dict(aim), iteration)
+            total = score(scores)
+            if best is None or total > best[0]:
+                best = (total, dict(aim), iteration)
             for k, error in errors.items():
                 if error is None:
                     if k in last_on_time and aim[k] != last_on_time[k]:  # lost by its own correction
@@ -167,12 +214,13 @@ def save(directory: Path, song, result: Result) -> Path:
         "protocol": None, "budget_steps": result.env_steps, "intensity_randomization": False,
         "fingering": result.fingering,
         **result.env_spec,
-        "task": asdict(TaskConfig(fingering=result.fingering)),
+        "task": asdict(TaskConfig(fingering="ot" if result.fingering == "ot" else "labels")),
         "residual": None,
         "rehearsal": {"base": {"method": checkpoints.KINEMATIC_BASE, "plan": plan.version,
                                "kinematic": kinematic.fingerprint(plan)},
                       "settings": {**asdict(settings), "intensities": list(settings.intensities)},
-                      "chosen": {str(c): i for c, i in result.chosen.items()}},
+                      "chosen": {str(c): i for c, i in result.chosen.items()},
+                      "fingerings": {k: (None if v is None else round(v, 4)) for k, v in result.fingerings.items()}},
         "device": "cpu",
         "host": {"cpus": os.cpu_count(), "machine": platform.machine(), "cpu_model": hardware.cpu_info()["model"]},
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),

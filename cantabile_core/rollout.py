@@ -28,25 +28,35 @@ def random_policy(env: CantabileEnv, seed: int = 0) -> Policy:
     return lambda observation: rng.uniform(env.action_low, env.action_high).astype(np.float32)
 
 
-def kinematic_policy(env: CantabileEnv, seed: int = 0, plan: Optional[int] = None) -> Policy:
+def kinematic_policy(env: CantabileEnv, seed: int = 0, plan: Optional[int] = None, fingering: str = "auto") -> Policy:
     """The score-driven pianist (`kinematic.py`): IK toward fingertip targets planned from
-    the score, at the current plan or an earlier one (the base a shipped residual learnt on)."""
-    return kinematic.KinematicPianist(env, plan=kinematic.PLANS[plan] if plan is not None else None)
+    the score, at the current plan or an earlier one (the base a shipped residual learnt on),
+    fingered as `fingering` says (`kinematic.FINGERINGS`)."""
+    return kinematic.KinematicPianist(env, plan=kinematic.PLANS[plan] if plan is not None else None, fingering=fingering)
 
 
-def _earlier_plan(version: int) -> Callable[[CantabileEnv, int], Policy]:
-    return lambda env, seed: kinematic_policy(env, seed, version)
+def _earlier_plan(version: int) -> Callable[[CantabileEnv, int, str], Policy]:
+    return lambda env, seed, fingering: kinematic_policy(env, seed, version, fingering=fingering)
 
 
-UNTRAINED_POLICIES = {"zero": lambda env, seed: zero_policy(env), "random": random_policy, "kinematic": kinematic_policy,
+UNTRAINED_POLICIES = {"zero": lambda env, seed, fingering: zero_policy(env),
+                      "random": lambda env, seed, fingering: random_policy(env, seed),
+                      "kinematic": lambda env, seed, fingering: kinematic_policy(env, seed, fingering=fingering),
                       **{f"kinematic_plan{v}": _earlier_plan(v) for v in kinematic.PLANS if v != kinematic.PLAN.version}}
 
 
-def untrained_policy(name: str, env: CantabileEnv, seed: int = 0) -> Policy:
-    """A policy that needs no checkpoint, by name (the CLI's --policy)."""
+def task_fingering(fingering: str) -> str:
+    """The env's fingering mode for a pianist's fingering: a refingered score keeps its
+    labels (the env observes and rewards those); the others are the env's own."""
+    return "labels" if fingering == "refingered" else fingering
+
+
+def untrained_policy(name: str, env: CantabileEnv, seed: int = 0, fingering: str = "auto") -> Policy:
+    """A policy that needs no checkpoint, by name (the CLI's --policy); `fingering` is the
+    kinematic pianist's (the others play without one)."""
     if name not in UNTRAINED_POLICIES:
         raise ValueError(f"unknown policy {name!r}; valid: {', '.join(UNTRAINED_POLICIES)}")
-    return UNTRAINED_POLICIES[name](env, seed)
+    return UNTRAINED_POLICIES[name](env, seed, fingering)
 
 
 def build_policy(source, song, intensity: float = 1.0, seed: int = 0,
@@ -55,9 +65,9 @@ def build_policy(source, song, intensity: float = 1.0, seed: int = 0,
     an untrained policy (zero, random, kinematic) or is a checkpoint (directory or loaded),
     which plays in the task it trained in (fingering mode included)."""
     if isinstance(source, str) and source in UNTRAINED_POLICIES:
-        env = CantabileEnv(song, TaskConfig(intensity=intensity, fingering=fingering), seed=seed)
+        env = CantabileEnv(song, TaskConfig(intensity=intensity, fingering=task_fingering(fingering)), seed=seed)
         env.reset(seed=seed)  # dm_control builds the final Physics on the first reset
-        return env, untrained_policy(source, env, seed)
+        return env, untrained_policy(source, env, seed, fingering)
     ckpt = source if isinstance(source, checkpoints.Checkpoint) else checkpoints.load_checkpoint(Path(source))
     env = CantabileEnv(song, checkpoints.task_config(ckpt.config, intensity), seed=seed)
     return env, checkpoints.load_policy(ckpt, env)

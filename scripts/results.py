@@ -47,8 +47,10 @@ def untrained_row(song, policy: str, fingering: str, baseline, trained_on: str =
 
 
 def kinematic_rows(song, baseline):
-    """The score-driven pianist, no training: with the song's labels and with them hidden."""
-    return [untrained_row(song, "kinematic", mode, baseline) for mode in (("labels", "ot") if song.has_fingering else ("ot",))]
+    """The score-driven pianist, no training: with the song's labels, refingered for this
+    hand (the labels' hands), and with the labels hidden."""
+    return [untrained_row(song, "kinematic", mode, baseline)
+            for mode in (("labels", "refingered", "ot") if song.has_fingering else ("ot",))]
 
 
 def residual_base_rows(song, configs, baseline):

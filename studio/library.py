@@ -287,7 +287,8 @@ class Library:
         except checkpoints.CheckpointError:
             return None
         method = method_label(config)
-        what = (f"the kinematic pianist, rehearsed ({config['steps']:,} simulated steps)" if config.get("rehearsal")
+        refingered = ", refingered for its hands" if config.get("fingering") == "refingered" else ""
+        what = (f"the kinematic pianist, rehearsed{refingered} ({config['steps']:,} simulated steps)" if config.get("rehearsal")
                 else f"{method}, {config['steps']:,} steps")
         return PolicyEntry(pid, f"{label}: {what}", method, int(config["steps"]), source, path)
 

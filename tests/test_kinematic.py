@@ -146,6 +146,26 @@ def test_discovered_fingering_gives_every_note_a_finger_of_the_right_hand():
     assert plan3.strokes == kinematic.strokes_discovered(env.task.targets, plan3.key_points, plan3.press_offsets)
 
 
+def test_refingered_keeps_the_labels_hands_and_plans_fingers_this_hand_can_play():
+    song = songs.load("nocturne")
+    env, pianist = rollout.build_policy("kinematic", song, fingering="refingered")
+    assert pianist.fingering_mode == "refingered" and env.task.fingering_mode == "labels"
+    labelled = {(s.key, s.onset): s for s in kinematic.strokes_from_labels(env.task.targets)}
+    for s in pianist.strokes:  # every stroke is a written note, in the hand its label gives it
+        assert (s.finger >= 5) == (labelled[s.key, s.onset].finger >= 5)
+        assert not (s.finger % 5 == 0 and pianist.key_is_black[s.key]), "a thumb on a black key"
+    # the labels give 9 black keys to a thumb; the plan leaves out what this hand cannot play
+    assert sum(s.finger % 5 == 0 and pianist.key_is_black[s.key] for s in labelled.values()) == 9
+    assert 0.75 * len(labelled) <= len(pianist.strokes) < len(labelled)
+    assert sum(s.finger != labelled[s.key, s.onset].finger for s in pianist.strokes) > 0
+    # the two forearms are planned apart: never nearer than where they touch (0.149 m)
+    right, left = (pianist.rest_forearm_y[h] + pianist.tx_sign[h] * (pianist.forearm_plan[h, :, 0] - pianist.rest_tx[h])
+                   for h in (0, 1))
+    assert np.min(right - left) > 0.149
+    with pytest.raises(ValueError, match="unknown fingering 'thumbs'; valid: auto, labels, refingered, ot"):
+        kinematic.KinematicPianist(env, fingering="thumbs")
+
+
 def test_a_score_with_p_and_f_passages_is_played_softer_and_louder():
     from cantabile_core import metrics
 

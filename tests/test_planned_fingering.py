@@ -56,3 +56,18 @@ def test_two_voices_split_low_to_the_left_hand_and_the_hands_never_cross():
     # a chord that spans more than one hand is split at its widest gap, not handed to one hand
     chord = [HandNote(k, 0, 10) for k in (0, 1, 10, 11)]
     assert fingering.split_hands(chord, KEY_Y, rest=(0.2, 0.0), span=0.1) == [1, 1, 0, 0]
+
+
+def test_a_hand_kept_clear_of_the_other_plays_from_the_side_it_is_allowed():
+    # key 2 alone: the middle finger plays it from place 0, where the hand need not move
+    note = [HandNote(2, 0, 10)]
+    assert fingering.plan_hand(note, KEY_Y, BLACK, HAND) == [2]
+    # the other hand's forearm keeps this one at place 0.03 or above (it is the right hand):
+    # only the thumb (place 0.04) plays key 2 from there
+    steps = np.full(20, 0.03)
+    assert fingering.plan_hand(note, KEY_Y, BLACK, HAND, keep_clear=(steps, 1)) == [0]
+    # at -0.03 or below (a left hand), the little finger (place -0.04)
+    assert fingering.plan_hand(note, KEY_Y, BLACK, HAND, keep_clear=(-steps, -1)) == [4]
+    # the limit counts only while the chord's place is held: cleared before the note, free again
+    later = np.where(np.arange(20) < 5, 0.03, -1.0)
+    assert fingering.plan_hand([HandNote(2, 10, 15)], KEY_Y, BLACK, HAND, keep_clear=(later, 1)) == [2]

@@ -91,7 +91,8 @@ def test_a_correction_moves_only_the_strikes_heard_beyond_the_tolerance(rehearse
 def test_a_rehearsal_checkpoint_replays_the_performance_it_kept(rehearsed):
     song, result, directory = rehearsed
     config = checkpoints.read_config(directory)
-    assert config["method"] == rehearsal.METHOD and config["steps"] == result.env_steps == 2 * 158
+    # two performances to choose the fingering (labels, refingered), two to rehearse it
+    assert config["method"] == rehearsal.METHOD and config["steps"] == result.env_steps == 4 * 158
     assert config["rehearsal"]["base"]["kinematic"] == kinematic.fingerprint()
     env, policy = rollout.build_policy(directory, song, 1.0)
     assert isinstance(policy, kinematic.KinematicPianist) and policy.rehearsal is not None
@@ -101,6 +102,22 @@ def test_a_rehearsal_checkpoint_replays_the_performance_it_kept(rehearsed):
         kept["note_f1"], kept["onset_f1"], kept["velocity_f1"])
     logged = checkpoints.read_metrics(directory)
     assert [r["performance"] for r in logged] == [0, 1]
+
+
+def test_a_rehearsal_plays_with_the_fingering_that_scored_better_uncorrected(rehearsed):
+    song, result, directory = rehearsed
+    tried = result.fingerings
+    assert set(tried) == {"labels", "refingered"} and result.fingering == max(tried, key=tried.get)
+    # twinkle's labels fit the hand: they score 2.08 uncorrected at c = 1, refingered 2.00
+    assert result.fingering == "labels"
+    first = result.history[0]  # the same uncorrected performance the choice scored
+    assert tried["labels"] == pytest.approx(first["note_f1"] + first["onset_f1"] + first["velocity_f1"])
+    config = checkpoints.read_config(directory)
+    assert config["fingering"] == "labels" and config["rehearsal"]["fingerings"] == {k: round(v, 4) for k, v in tried.items()}
+    # a rehearsal checkpoint replays with the fingering it chose
+    assert checkpoints.rehearsed_fingering({**config, "fingering": "refingered"}) == "refingered"
+    with pytest.raises(ValueError, match="unknown fingering 'thumbs'; valid: auto, labels, refingered, ot"):
+        rehearsal.rehearse(song, rehearsal.Settings(iterations=1, intensities=(1.0,)), fingering="thumbs")
 
 
 def test_a_rehearsal_refuses_another_calibration_and_another_song(rehearsed, tmp_path):

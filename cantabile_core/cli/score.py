@@ -66,11 +66,13 @@ def cmd_rollout(args) -> int:
             print(f"note: {song.name} carries no fingering labels; the label-based fingering reward is disabled for it "
                   "and fingering is discovered by optimal transport instead", file=sys.stderr)
         try:
-            env = env_lib.CantabileEnv(song, env_lib.TaskConfig(intensity=args.intensity, fingering=args.fingering),
+            env = env_lib.CantabileEnv(song, env_lib.TaskConfig(intensity=args.intensity,
+                                                                fingering=rollout.task_fingering(args.fingering)),
                                        seed=args.seed)
+            env.reset(seed=args.seed)
+            policy = rollout.untrained_policy(args.policy, env, args.seed, args.fingering)
         except ValueError as error:
             raise UsageError(str(error)) from None
-        policy = rollout.untrained_policy(args.policy, env, args.seed)
         result = rollout.rollout(env, policy, seed=args.seed)
     scores = rollout.write_rollout(result, args.out, args.tau)
     print(f"wrote {args.out}/performance.mid, reference.mid, performance.wav, reference.wav, metrics.json")
@@ -121,8 +123,9 @@ def add_commands(sub) -> None:
     p.add_argument("--checkpoint", type=Path, default=None,
                    help="a trained checkpoint directory: its deterministic policy, in the task it trained in")
     p.add_argument("--intensity", type=positive_number, default=C.INTENSITY_DEFAULT)
-    p.add_argument("--fingering", choices=("auto", "labels", "ot"), default="auto",
-                   help="without --checkpoint: the song's labels, or fingering discovered without them (ot; "
+    p.add_argument("--fingering", choices=("auto", "labels", "refingered", "ot"), default="auto",
+                   help="without --checkpoint: the song's labels; the labels' hands with the kinematic pianist's "
+                        "fingers planned for this hand (refingered); or fingering discovered without them (ot; "
                         "labels hidden: the kinematic pianist plans it for the hand, its plans 2-3 and "
                         "trained policies assign by nearest fingertip); auto uses labels where the song has them")
     p.add_argument("--seed", type=int, default=0, help="initial state (and the random policy); 0 is what `cantabile eval` plays")

@@ -50,8 +50,10 @@ def add_commands(sub) -> None:
                         "them the corrections are interpolated")
     p.add_argument("--tolerance", type=float, default=None,
                    help="errors this small (MIDI velocity) are left alone (default 6, rehearsal.Settings)")
-    p.add_argument("--fingering", choices=("auto", "labels", "ot"), default="auto",
-                   help="the score's labels, or discovered (default: labels if the song has them)")
+    p.add_argument("--fingering", choices=("auto", "labels", "refingered", "ot"), default="auto",
+                   help="the score's labels; the labels' hands with the fingers planned for this hand (refingered); "
+                        "planned without the labels (ot); default: whichever of labels and refingered plays the "
+                        "song better, for a song with labels")
     p.add_argument("--quiet", action="store_true", help="do not print a line per performance")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=cmd_rehearse)
