@@ -93,7 +93,8 @@ def main(argv=None) -> int:
         changed = {k: x for k, x in dataclasses.asdict(v).items() if x != getattr(kinematic.PLANS[v.version], k)}
         print(f"variant {i + 1}: plan {v.version} with {changed}")
     print(f"mean over c = {', '.join(f'{c:g}' for c in args.intensities)}: Note F1 / Onset F1 / Velocity F1")
-    # A checkpoint is scored on its own fingering's line, asked for or not (it is never left out).
+    # A checkpoint is scored on its own fingering's line, asked for or not (it is never left out); a
+    # rehearsal that refingered the labels plays on the labels' line, and says so.
     fingerings = list(dict.fromkeys(list(args.fingerings) + [checkpoints.fingering_of(config) for _, config in configs]))
     for fingering in fingerings:
         for name, song in loaded.items():
@@ -101,7 +102,8 @@ def main(argv=None) -> int:
                 continue
             envs = {c: CantabileEnv(song, TaskConfig(intensity=c, fingering=fingering), seed=0) for c in args.intensities}
             cells = [f"{label}: " + " / ".join(f"{x:.3f}" for x in mean_scores(plan, envs)) for label, plan in plans]
-            cells += [f"{d}: " + " / ".join(f"{x:.3f}" for x in checkpoint_scores(d, song, args.intensities))
+            cells += [f"{d}{' (refingered)' if config.get('fingering') == 'refingered' else ''}: "
+                      + " / ".join(f"{x:.3f}" for x in checkpoint_scores(d, song, args.intensities))
                       for d, config in configs if config["song"] == name and checkpoints.fingering_of(config) == fingering]
             print(f"{name:14s} {fingering:6s} " + "   ".join(cells), flush=True)
     return 0

@@ -297,20 +297,27 @@ def residual_on_kinematic_note(rows) -> str:
 
 
 def rehearsal_note(rows, sweeps) -> str:
-    """The rehearsed kinematic pianist against the kinematic pianist it corrects."""
+    """The rehearsed kinematic pianist against the kinematic pianist it corrects (with the
+    fingering it chose, `rehearsal.choose_fingering`)."""
     reh = next((r for r in rows if r["method"] == rehearsal.METHOD), None)
-    kin = next((r for r in rows if r["method"] == "kinematic"), None)
-    if not (reh and kin):
+    if reh is None:
+        return ""
+    fingering = checkpoints.rehearsed_fingering(checkpoints.read_config(ROOT / reh["checkpoint"]))
+    base = "kinematic_refingered" if fingering == "refingered" else "kinematic"
+    kin = next((r for r in rows if r["method"] == base), None)
+    if kin is None:
         return ""
     parts = [f"{name} {_f(kin[key])} -> {_f(reh[key])} ({reh[key] - kin[key]:+.3f})"
              for key, name in (("note_f1", "Note F1"), ("onset_f1", "Onset F1"), ("velocity_f1", "Velocity F1"))]
     slopes = {s["checkpoint"]: s["slope"] for s in sweeps}
     slope = slopes.get(reh["checkpoint"])
-    swept = (f"; intensity slope {_f(slopes['kinematic'])} -> {_f(slope)}" if slope is not None and "kinematic" in slopes
-             else "")
+    swept = ("" if slope is None else f"; intensity slope {_f(slope)}" if base != "kinematic" or "kinematic" not in slopes
+             else f"; intensity slope {_f(slopes['kinematic'])} -> {_f(slope)}")
+    chose = (" It plays refingered (the labels' hands, the fingers planned for this hand), which scored better "
+             "uncorrected than the labels, so it is compared with `kinematic_refingered`." if base != "kinematic" else "")
     return (f"The rehearsed kinematic pianist (`kinematic_rehearsed`: the same controller, each strike's velocity "
             f"corrected by what it heard in {reh['train_steps']:,} env steps of its own performances, "
-            f"`cantabile rehearse`) against the kinematic pianist at c = 1: " + ", ".join(parts) + swept + ".")
+            f"`cantabile rehearse`) against the kinematic pianist at c = 1: " + ", ".join(parts) + swept + "." + chose)
 
 
 def default_policy_note(data) -> str:

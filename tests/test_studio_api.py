@@ -475,7 +475,7 @@ def test_listing_policies_reads_no_weights(tmp_path, monkeypatch):
     monkeypatch.setattr(checkpoints, "load_file", lambda path, *a, **k: read.append(path) or real(path, *a, **k))
     studio = Studio("nocturne", tmp_path)
     try:
-        # the default policy's weights, once; none where it is the kinematic pianist (nocturne's now)
+        # the default policy's weights, once (nocturne's rehearsal: its corrections); none where it is the kinematic pianist
         assert len(read) == (studio.session.policy_entry.path is not None), f"the start read {read}"
         read.clear()
         client = TestClient(create_app(studio, PORT), base_url=BASE)
