@@ -115,10 +115,9 @@ def score(metrics: dict) -> float:
 
 
 def _envs(song, intensities, fingering: str) -> Dict[float, CantabileEnv]:
-    task_fingering = "labels" if fingering == "refingered" else fingering
     envs = {}
     for c in intensities:
-        envs[c] = CantabileEnv(song, TaskConfig(intensity=c, fingering=task_fingering), seed=0)
+        envs[c] = CantabileEnv(song, TaskConfig(intensity=c, fingering=rollout.task_fingering(fingering)), seed=0)
         envs[c].reset(seed=0)
     return envs
 
@@ -133,9 +132,9 @@ def choose_fingering(song, settings: Settings, plan: kinematic.Plan,
         raise ValueError(f"unknown fingering {fingering!r}; valid: {', '.join(kinematic.FINGERINGS)}")
     if fingering != "auto":
         return {fingering: None}, 0
-    envs = _envs(song, settings.intensities, "auto")
-    if next(iter(envs.values())).task.fingering_mode != "labels":
+    if not song.has_fingering:
         return {"ot": None}, 0
+    envs = _envs(song, settings.intensities, "labels")
     scores, steps = {}, 0
     for candidate in ("labels", "refingered"):
         played = [rollout.rollout(env, kinematic.KinematicPianist(env, plan=plan, fingering=candidate), seed=0)
@@ -214,7 +213,7 @@ def save(directory: Path, song, result: Result) -> Path:
         "protocol": None, "budget_steps": result.env_steps, "intensity_randomization": False,
         "fingering": result.fingering,
         **result.env_spec,
-        "task": asdict(TaskConfig(fingering="ot" if result.fingering == "ot" else "labels")),
+        "task": asdict(TaskConfig(fingering=rollout.task_fingering(result.fingering))),
         "residual": None,
         "rehearsal": {"base": {"method": checkpoints.KINEMATIC_BASE, "plan": plan.version,
                                "kinematic": kinematic.fingerprint(plan)},

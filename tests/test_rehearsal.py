@@ -164,3 +164,12 @@ def test_cli_help_names_the_default_settings():
     assert f"default {rehearsal.Settings().iterations}," in helps["iterations"]
     assert "default " + " ".join(f"{c:g}" for c in rehearsal.Settings().intensities) in helps["intensities"]
     assert f"default {rehearsal.Settings().tolerance:g}," in helps["tolerance"]
+
+
+def test_cli_offers_the_pianists_fingerings():
+    from cantabile_core.cli import build_parser
+
+    commands = next(a for a in build_parser()._actions if a.dest == "command").choices
+    for command in ("rehearse", "rollout"):
+        (choice,) = [a.choices for a in commands[command]._actions if a.dest == "fingering"]
+        assert tuple(choice) == kinematic.FINGERINGS, command
