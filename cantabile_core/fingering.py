@@ -157,7 +157,7 @@ def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarra
             limit, side = keep_clear
             until = chords[c_index + 1][0] if c_index + 1 < len(chords) else onset + 1
             during = limit[min(onset, len(limit) - 1) : max(until, onset + 1)]
-            nearest = side * float((side * during).max()) if len(during) else None
+            nearest = side * float((side * during).max())
         expanded = {}
         for cost, place, held, played in plans:
             held = tuple((i, f) for i, f in held if notes[i].release > onset)
@@ -180,7 +180,7 @@ def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarra
                         here = sum(y[i] - offsets[f] for i, f in sounding) / len(sounding)
                         far = sum(frames[i] for i, f in pairs if abs(y[i] - offsets[f] - here) > hand.reach)
                         c = cost + left_out + MISS_FRACTION * far + MOVE * abs(here - place)
-                        if keep_clear is not None and nearest is not None:
+                        if keep_clear is not None:
                             c += COLLIDE * max(0.0, side * (nearest - here))
                         key = (round(here, 3), tuple(sorted(sounding)))
                         if key not in expanded or expanded[key][0] > c:

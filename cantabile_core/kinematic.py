@@ -313,6 +313,12 @@ def strokes_discovered(targets, key_positions: np.ndarray, rest_tips: np.ndarray
     return sorted(strokes, key=lambda s: (s.onset, s.key))
 
 
+def hand_model(press_offsets: np.ndarray, hand: int, reach: float) -> fingering_lib.HandModel:
+    """What hand 0 (right) or 1 (left) can play, for the fingering planner: its fingers'
+    places across the keys (`press_offsets`' y), `reach` either side, no black key to the thumb."""
+    return fingering_lib.HandModel(tuple(press_offsets[5 * hand : 5 * hand + 5, 1]), reach, no_black=(0,))
+
+
 def strokes_planned(targets, key_positions: np.ndarray, key_black: np.ndarray, press_offsets: np.ndarray,
                     reach: float) -> List[Stroke]:
     """Fingering planned for this hand model (`fingering.split_hands`, `fingering.plan_hand`):
@@ -326,7 +332,7 @@ def strokes_planned(targets, key_positions: np.ndarray, key_black: np.ndarray, p
     strokes = []
     for hand in (0, 1):
         mine = [n for n, h in zip(runs, hands) if h == hand]
-        model = fingering_lib.HandModel(tuple(press_offsets[5 * hand : 5 * hand + 5, 1]), reach, no_black=(0,))
+        model = hand_model(press_offsets, hand, reach)
         for n, finger in zip(mine, fingering_lib.plan_hand(mine, key_y, key_black, model)):
             if finger is not None:
                 strokes.append(Stroke(5 * hand + finger, n.key, n.onset, n.release, int(targets.onset_velocity[n.onset, n.key])))
@@ -715,8 +721,7 @@ class KinematicPianist:
         for hand in (1, 0):
             mine = [s for s in labels if (s.finger >= 5) == bool(hand)]
             notes = [fingering_lib.HandNote(s.key, s.onset, s.release) for s in mine]
-            model = fingering_lib.HandModel(tuple(self.press_offsets[5 * hand : 5 * hand + 5, 1]), self.plan.finger_reach,
-                                            no_black=(0,))
+            model = hand_model(self.press_offsets, hand, self.plan.finger_reach)
             keep_clear = None
             if hand == 0:  # the right hand's place (its shift) stays clear of the left forearm's path
                 left = (self._plan_forearm(targets.steps, strokes)[1, :, 0] - self.rest_tx[1]) * self.tx_sign[1]

@@ -102,7 +102,7 @@ def main(argv=None) -> int:
                 continue
             envs = {c: CantabileEnv(song, TaskConfig(intensity=c, fingering=fingering), seed=0) for c in args.intensities}
             cells = [f"{label}: " + " / ".join(f"{x:.3f}" for x in mean_scores(plan, envs)) for label, plan in plans]
-            cells += [f"{d}{' (refingered)' if config.get('fingering') == 'refingered' else ''}: "
+            cells += [f"{d}{' (refingered)' if checkpoints.rehearsed_fingering(config) == 'refingered' else ''}: "
                       + " / ".join(f"{x:.3f}" for x in checkpoint_scores(d, song, args.intensities))
                       for d, config in configs if config["song"] == name and checkpoints.fingering_of(config) == fingering]
             print(f"{name:14s} {fingering:6s} " + "   ".join(cells), flush=True)

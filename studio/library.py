@@ -287,7 +287,7 @@ class Library:
         except checkpoints.CheckpointError:
             return None
         method = method_label(config)
-        refingered = ", refingered for its hands" if config.get("fingering") == "refingered" else ""
+        refingered = ", refingered for its hands" if checkpoints.rehearsed_fingering(config) == "refingered" else ""
         what = (f"the kinematic pianist, rehearsed{refingered} ({config['steps']:,} simulated steps)" if config.get("rehearsal")
                 else f"{method}, {config['steps']:,} steps")
         return PolicyEntry(pid, f"{label}: {what}", method, int(config["steps"]), source, path)
