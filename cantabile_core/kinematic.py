@@ -577,8 +577,13 @@ class KinematicPianist:
         n_right = len(hands[0].actuators)
         slices = (slice(0, n_right), slice(n_right, n_right + len(hands[1].actuators)))
         self.ik = [HandIK(physics, h, s, self.plan.ik_damping) for h, s in zip(hands, slices)]
-        self._key_geometry(physics)
-        self._rest(physics)
+        # Geometry is measured at the model's reset pose (qpos0, at rest: what `env.reset`
+        # gives), not at the env's current state: a pianist built at the end of another's
+        # episode, keys still down and hands away, would otherwise plan from that state.
+        rest = mujoco.MjData(self.model)
+        mujoco.mj_forward(self.model, rest)
+        self._key_geometry(physics, rest)
+        self._rest(physics, rest)
         targets = self.task.targets
         if fingering not in FINGERINGS:
             raise ValueError(f"unknown fingering {fingering!r}; valid: {', '.join(FINGERINGS)}")
@@ -611,7 +616,7 @@ class KinematicPianist:
         dof = int(physics.bind(slide.joint).dofadr)
         damping = float(physics.model.dof_damping[dof])
         inertia = np.zeros((physics.model.nv, physics.model.nv))
-        mujoco.mj_fullM(self.model, physics.data.ptr, inertia)
+        mujoco.mj_fullM(self.model, rest, inertia)
         mass = float(inertia[dof, dof])
         system = np.array([[0.0, 1.0], [-kp / mass, -damping / mass]])
         self._slide_phi = scipy.linalg.expm(system * C.CONTROL_TIMESTEP)
@@ -663,11 +668,12 @@ class KinematicPianist:
 
     # Geometry.
 
-    def _key_geometry(self, physics) -> None:
+    def _key_geometry(self, physics, rest) -> None:
+        """Each key's press point and top, at rest (`rest`: the reset pose's MjData)."""
         points, tops, blacks = [], [], []
         for key in range(C.NUM_KEYS):
             geom = physics.bind(self.task.piano.keys[key].geom[0])
-            centre, size = geom.xpos.copy(), geom.size
+            centre, size = rest.geom_xpos[geom.element_id].copy(), geom.size
             black = size[0] < 0.06
             blacks.append(black)
             centre[0] = (centre[0] + self.plan.black_press_x) if black else self.plan.white_press_x
@@ -679,17 +685,16 @@ class KinematicPianist:
         self.keys_top = float(self.key_tops.max())  # the black keys' tops: what a fingertip clears to pass over the keys
         self.key_is_black = np.array(blacks)
 
-    def _rest(self, physics) -> None:
-        """Fingertip places on the hand, measured at the reset pose."""
-        self.rest_tips = np.concatenate([physics.bind(h.fingertip_sites).xpos for h in
-                                         (self.task.right_hand, self.task.left_hand)]).copy()
+    def _rest(self, physics, rest) -> None:
+        """Fingertip places on the hand, measured at the reset pose (`rest`)."""
+        self.rest_tips = np.concatenate([rest.site_xpos[ik.site_ids] for ik in self.ik]).copy()
         # Where on the hand each fingertip presses: at rest, except the thumb, which reaches
         # the keys only tucked under the palm, the plan's `thumb_tuck` toward the index finger.
         self.press_offsets = self.rest_tips.copy()
         for thumb, index in ((0, 1), (5, 6)):
             self.press_offsets[thumb, 1] += self.plan.thumb_tuck * np.sign(self.rest_tips[index, 1] - self.rest_tips[thumb, 1])
         data = self._data
-        data.qpos[:] = physics.data.qpos
+        data.qpos[:] = rest.qpos
         # d(fingertip y)/d(forearm_tx) per hand (+1 or -1: the hands are mirrored).
         self.tx_sign = []
         for ik in self.ik:
@@ -699,9 +704,9 @@ class KinematicPianist:
             mujoco.mj_kinematics(self.model, data)
             self.tx_sign.append(float(np.sign(np.mean(data.site_xpos[ik.site_ids, 1] - y0))))
             ik.apply(data.qpos, -np.eye(ik.n)[ik.forearm_tx] * 0.01)
-        self.rest_tx = [float(ik.coordinates(physics.data.qpos)[ik.forearm_tx]) for ik in self.ik]
+        self.rest_tx = [float(ik.coordinates(rest.qpos)[ik.forearm_tx]) for ik in self.ik]
         # Each forearm's place across the keys at rest (where a hand shift of 0 puts it).
-        self.rest_forearm_y = [float(physics.bind(ik.hand.root_body).xpos[1]) for ik in self.ik]
+        self.rest_forearm_y = [float(rest.xpos[physics.bind(ik.hand.root_body).element_id, 1]) for ik in self.ik]
 
     def _strokes_refingered(self, targets) -> List[Stroke]:
         """The score's labels choose the hand of every note; the fingers within each hand are

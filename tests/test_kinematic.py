@@ -64,6 +64,25 @@ def test_actions_stay_in_the_box_and_the_note_sounds(one_note):
     assert (30, 51) in sounded
 
 
+
+def test_a_pianist_built_mid_performance_plans_as_one_built_at_reset():
+    # Its geometry (key tops, fingertip places, the hands' rest) is the reset pose's, not the
+    # moment's: a pianist built in an env another has just played in plays the same song.
+    song = tiny_song([(36, 0.0, 0.2, 50, 9), (72, 1.5, 1.9, 64, 1)])
+    env = CantabileEnv(song, TaskConfig())
+    observation = env.reset()
+    at_reset = kinematic.KinematicPianist(env)
+    for _ in range(32):  # key 51 struck at step 30 and still down; the hands have moved
+        observation = env.step(at_reset(observation)).observation
+    assert env.task.piano.activation[51]
+    mid_song = kinematic.KinematicPianist(env)
+    for name in ("key_points", "key_tops", "rest_tips", "press_offsets", "forearm_plan"):
+        assert np.array_equal(getattr(mid_song, name), getattr(at_reset, name)), name
+    assert (mid_song.rest_tx, mid_song.rest_forearm_y, mid_song.tx_sign) == \
+        (at_reset.rest_tx, at_reset.rest_forearm_y, at_reset.tx_sign)
+    assert mid_song.strokes == at_reset.strokes
+    assert np.array_equal(mid_song._slide_phi, at_reset._slide_phi)
+
 def test_intensity_changes_the_next_strike(one_note):
     env, pianist = one_note
     soft = pianist.next_strike(1, 20, 0.5)
