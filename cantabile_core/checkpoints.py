@@ -90,17 +90,58 @@ def rehearsed_fingering(config: dict) -> str:
 
 def rehearsed_pianist(env, config: dict, tensors: Dict[str, torch.Tensor]):
     """The kinematic pianist a rehearsal checkpoint describes, for `env`."""
+    return _rehearsed(env, config["rehearsal"]["base"], rehearsed_fingering(config), tensors)
+
+
+def _rehearsed(env, base: dict, fingering: str, tensors: Dict[str, torch.Tensor]):
+    """The kinematic pianist on the plan `base` records, fingered `fingering`, with the
+    rehearsal's corrections in `tensors` (`REHEARSAL_TENSORS`)."""
     missing = [name for name in REHEARSAL_TENSORS if name not in tensors]
     if missing:
         raise CheckpointError(f"a rehearsal checkpoint lacks the tensors {', '.join(missing)}")
-    plan = kinematic_plan(config["rehearsal"]["base"], "rehearse the song again (cantabile rehearse)")
+    plan = kinematic_plan(base, "rehearse the song again (cantabile rehearse)")
     env.reset()
     try:
         rehearsal = kinematic.Rehearsal(*(tensors[name].numpy() for name in REHEARSAL_TENSORS))
-        return kinematic.KinematicPianist(env, plan=plan, rehearsal=rehearsal, fingering=rehearsed_fingering(config))
+        return kinematic.KinematicPianist(env, plan=plan, rehearsal=rehearsal, fingering=fingering)
     except ValueError as error:
         raise CheckpointError(f"this rehearsal cannot play {env.song.name!r}: {error}; rehearse it again "
                               "(cantabile rehearse)") from None
+
+
+# A residual may also learn on a rehearsal: the kinematic pianist with its corrections.
+# Its config records the rehearsal's plan and fingering; the corrections travel in the
+# residual's own tensors (base.rehearsal.*), so the residual is self-contained.
+REHEARSED_BASE = "kinematic_rehearsed"
+PIANIST_BASES = (KINEMATIC_BASE, REHEARSED_BASE)  # bases rebuilt from the song, not networks
+
+
+def is_rehearsal(config: dict) -> bool:
+    return bool(config.get("rehearsal"))
+
+
+def rehearsed_base_config(ckpt: "Checkpoint") -> dict:
+    """The base config of a residual trained on the rehearsal `ckpt`."""
+    config = ckpt.config
+    return {"path": str(ckpt.path), "method": REHEARSED_BASE, "steps": config["steps"], "song": config["song"],
+            "plan": config["rehearsal"]["base"]["plan"], "kinematic": config["rehearsal"]["base"]["kinematic"],
+            "fingering": rehearsed_fingering(config)}
+
+
+def rehearsal_of(tensors: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    """A rehearsal's corrections among a checkpoint's tensors."""
+    return {name: tensors[name] for name in REHEARSAL_TENSORS if name in tensors}
+
+
+def pianist_base(env, base: dict, tensors: Optional[Dict[str, torch.Tensor]] = None):
+    """A residual's frozen base when it is a pianist rather than a network (`base`: the
+    residual config's base; `tensors`: a rehearsal's corrections, unprefixed): the
+    kinematic pianist, or the rehearsed one; None for a network base."""
+    if base["method"] == KINEMATIC_BASE:
+        return kinematic_base(env, base)
+    if base["method"] == REHEARSED_BASE:
+        return _rehearsed(env, base, str(base.get("fingering", "auto")), tensors or {})
+    return None
 
 
 @dataclass
@@ -245,13 +286,12 @@ def load_policy(source: Union[Path, Checkpoint], env) -> Callable[[np.ndarray], 
 
 def policy_from(config: dict, tensors: Dict[str, torch.Tensor], env) -> Callable[[np.ndarray], np.ndarray]:
     """The deterministic policy that a checkpoint config and its tensors describe."""
-    if config.get("rehearsal"):
+    if is_rehearsal(config):
         return rehearsed_pianist(env, config, tensors)
     if config.get("residual"):
         res = config["residual"]
-        if res["base"]["method"] == KINEMATIC_BASE:
-            base = kinematic_base(env, res["base"])
-        else:
+        base = pianist_base(env, res["base"], {k[len("base."):]: v for k, v in tensors.items() if k.startswith("base.")})
+        if base is None:
             base = build_actor(config, tensors, "base")
         actor = build_actor(config, tensors, "actor", residual_actor=True)
         return residual.ResidualPolicy(base, actor, res["mask"], res["alpha"], env.action_low, env.action_high)

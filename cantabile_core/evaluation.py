@@ -24,7 +24,8 @@ class EvalError(ValueError):
 def method_label(config: dict) -> str:
     if config.get("residual"):
         base = config["residual"]["base"]["method"]
-        return "residual_" + {"robopianist": "rp", "kinematic": "kinematic"}.get(base, "e2e")
+        return "residual_" + {"robopianist": "rp", checkpoints.KINEMATIC_BASE: "kinematic",
+                              checkpoints.REHEARSED_BASE: "rehearsed"}.get(base, "e2e")
     label = config["method"]
     label += "_ir" if config.get("intensity_randomization") else ""
     # trained with the song's fingering labels hidden (discovered fingering on a labelled song)

@@ -55,7 +55,7 @@ from cantabile_core.files import atomic_write_bytes
 from cantabile_core.rl import hardware
 from cantabile_core.targets import check_intensity, command_velocity
 
-METHOD = "kinematic_rehearsed"
+METHOD = checkpoints.REHEARSED_BASE  # a rehearsal checkpoint's method, and a residual's base on it
 DEFAULT_INTENSITIES = (0.5, 0.75, 1.0, 1.25, 1.5)
 
 

@@ -135,6 +135,48 @@ def test_a_rehearsal_refuses_another_calibration_and_another_song(rehearsed, tmp
         rollout.build_policy(directory, songs.load("nocturne"), 1.0)
 
 
+@pytest.mark.slow
+def test_a_residual_learns_on_a_rehearsal_and_carries_its_corrections(rehearsed, tmp_path):
+    """`--base` a rehearsal checkpoint: the residual's frozen base is the rehearsed pianist,
+    its corrections travel in the residual's tensors, and a base rehearsed again is not resumed on."""
+    import shutil
+    from cantabile_core import evaluation
+    from cantabile_core.rl import train
+
+    song, result, directory = rehearsed
+    base_dir = tmp_path / "rehearsal"
+    shutil.copytree(directory, base_dir)
+    out = tmp_path / "run"
+    config = train.TrainConfig(song="twinkle", method="residual", base=str(base_dir), out=out, steps=200,
+                               eval_every=200, progress=False, compile="off")  # concurrent: a worker process rebuilds the base
+    config.sac.warmup_steps = 100
+    train.train(config)
+    ckpt = checkpoints.load_checkpoint(out)
+    base = ckpt.config["residual"]["base"]
+    assert base["method"] == checkpoints.REHEARSED_BASE and base["fingering"] == result.fingering
+    assert base["kinematic"] == kinematic.fingerprint() and base["plan"] == kinematic.PLAN.version
+    assert evaluation.method_label(ckpt.config) == "residual_rehearsed"
+    stored = {k: v for k, v in ckpt.tensors.items() if k.startswith("base.")}
+    assert set(stored) == {f"base.{name}" for name in checkpoints.REHEARSAL_TENSORS}
+    assert np.array_equal(stored["base.rehearsal.offsets"].numpy(), result.rehearsal.offsets)
+    env, policy = rollout.build_policy(out, song, 1.0)
+    assert isinstance(policy.base, kinematic.KinematicPianist)
+    assert np.array_equal(policy.base.rehearsal.offsets, result.rehearsal.offsets)
+    assert rollout.rollout(env, policy).steps == 158
+    # Rehearsed again (here: one correction changed), the base is not the one the run learnt on.
+    tensors = checkpoints.load_checkpoint(base_dir).tensors
+    tensors["rehearsal.offsets"] = tensors["rehearsal.offsets"] + 1.0
+    checkpoints.save_checkpoint(base_dir, checkpoints.read_config(base_dir), tensors)
+    with pytest.raises(train.TrainError, match="rehearsed again"):
+        train.train(train.TrainConfig(song="twinkle", method="residual", base=str(base_dir), out=out, steps=400,
+                                      concurrent=False, progress=False, compile="off"))
+    # A rehearsal of another song is refused before any step.
+    with pytest.raises(train.TrainError, match="rehearsed on other strokes"):
+        train.train(train.TrainConfig(song="nocturne", method="residual", base=str(directory), out=tmp_path / "n",
+                                      steps=200, concurrent=False, progress=False, compile="off"))
+    assert not (tmp_path / "n" / checkpoints.CONFIG).exists()
+
+
 def test_cli_rehearse_names_bad_intensities(capsys, tmp_path):
     assert cli_main(["rehearse", "--song", "twinkle", "--intensities", "1.5", "1.0", "--out", str(tmp_path)]) == 2
     assert "distinct and increasing" in capsys.readouterr().err

@@ -13,7 +13,8 @@ def add_commands(sub) -> None:
     p.add_argument("--song", required=True)
     p.add_argument("--method", required=True, choices=METHODS)
     p.add_argument("--base", type=str, default=None,
-                   help="for --method residual: a base checkpoint directory, or 'kinematic' (the score-driven pianist)")
+                   help="for --method residual: a base checkpoint directory (a robopianist or e2e policy, or a rehearsal "
+                        "of the song: the score-driven pianist with its corrections), or 'kinematic' (the score-driven pianist)")
     p.add_argument("--steps", type=int, default=None, help="environment steps (default: the protocol's)")
     p.add_argument("--protocol", choices=tuple(PROTOCOLS), default="cpu")
     p.add_argument("--intensity-randomization", action="store_true", help=f"draw c ~ U[{C.INTENSITY_MIN}, {C.INTENSITY_MAX}] per episode")

@@ -70,7 +70,8 @@ class TrainConfig:
         if self.protocol not in PROTOCOLS:
             raise TrainError(f"unknown protocol {self.protocol!r}; valid: {', '.join(PROTOCOLS)}")
         if self.method == "residual" and self.base is None:
-            raise TrainError("--method residual needs --base CHECKPOINT (a robopianist or e2e checkpoint) or --base kinematic")
+            raise TrainError("--method residual needs --base CHECKPOINT (a robopianist, e2e or rehearsal checkpoint) "
+                             "or --base kinematic")
         if self.method != "residual" and self.base is not None:
             raise TrainError(f"--base is only for --method residual, not {self.method!r}")
         if self.steps is None:

@@ -80,9 +80,13 @@ class Trainer:
             base = checkpoints.load_checkpoint(config.base)
             checkpoints.check_compatible(base.config, env)
             if base.config.get("residual"):
-                raise TrainError(f"{config.base} is itself a residual; a base must be a robopianist or e2e checkpoint")
-            self.base_state = {k[len("actor.") :]: v for k, v in base.tensors.items() if k.startswith("actor.")}
-            self.base_config = base.config
+                raise TrainError(f"{config.base} is itself a residual; a base must be a robopianist, e2e or "
+                                 "rehearsal checkpoint, or kinematic")
+            if checkpoints.is_rehearsal(base.config):
+                self._rehearsed_base(base, env)
+            else:
+                self.base_state = {k[len("actor.") :]: v for k, v in base.tensors.items() if k.startswith("actor.")}
+                self.base_config = base.config
             extra_dim = env.action_dim
             low, high = residual.box(env.action_dim)
         else:
@@ -134,6 +138,19 @@ class Trainer:
 
     # Checkpoints.
 
+    def _rehearsed_base(self, base: "checkpoints.Checkpoint", env: CantabileEnv) -> None:
+        """A rehearsal as the frozen base: it must play this song, in the task it played in."""
+        played_in = base.config["task"]["fingering"]
+        if played_in != env.task.fingering_mode:
+            raise TrainError(f"{self.config.base} was rehearsed in the task with fingering {played_in!r}, and this run's "
+                             f"is {env.task.fingering_mode!r}; train with --fingering {played_in}")
+        self.base_config = checkpoints.rehearsed_base_config(base)
+        self.base_state = checkpoints.rehearsal_of(base.tensors)
+        try:
+            checkpoints.pianist_base(env, self.base_config, self.base_state)
+        except checkpoints.CheckpointError as error:
+            raise TrainError(f"{self.config.base}: {error}") from None
+
     def checkpoint_config(self, steps: int) -> dict:
         env, cfg = self.eval_env, self.config
         lambda_vel, lambda_onset = cfg.reward_weights()
@@ -167,11 +184,16 @@ class Trainer:
                 "base": {
                     "path": str(cfg.base), "method": self.base_config["method"],
                     "steps": self.base_config["steps"], "song": self.base_config["song"],
-                    **({"plan": self.base_config["plan"], "kinematic": self.base_config["kinematic"]}
-                       if cfg.kinematic_base else {}),
+                    **({k: self.base_config[k] for k in ("plan", "kinematic", "fingering") if k in self.base_config}
+                       if self.base_config["method"] in checkpoints.PIANIST_BASES else {}),
                 },
             }
         return config
+
+    def _pianist_base_config(self) -> Optional[dict]:
+        """The base config the simulation workers rebuild a pianist base from (None: a network)."""
+        pianist = self.base_config is not None and self.base_config["method"] in checkpoints.PIANIST_BASES
+        return self.base_config if pianist else None
 
     def policy_tensors(self) -> Dict[str, torch.Tensor]:
         tensors = {f"actor.{k}": v for k, v in layers.export_actor_state(self.learner.actor).items()}
@@ -213,6 +235,12 @@ class Trainer:
                     f"{self.out} holds a run with {key}={before!r}, not {now!r}; "
                     "use another --out or the same settings to resume"
                 )
+        if self.base_config is not None and self.base_config["method"] == checkpoints.REHEARSED_BASE \
+                and checkpoints.is_checkpoint(self.out):
+            saved = checkpoints.load_checkpoint(self.out).tensors
+            if any(not torch.equal(saved.get(f"base.{k}", torch.empty(0)), v) for k, v in self.base_state.items()):
+                raise TrainError(f"{self.out}: cannot resume: {self.config.base} is not the rehearsal this run "
+                                 "started on (it was rehearsed again); use another --out")
         if self.config.kinematic_base and checkpoints.is_checkpoint(self.out):
             saved_base = checkpoints.load_checkpoint(self.out).config["residual"]["base"]
             try:
@@ -369,7 +397,7 @@ class Trainer:
             self.last_losses = self.learner.update(batch)
 
     def _run_sequential(self, bar) -> None:
-        sim = Simulator(self.config, 0, self.base_state, self.worker_episodes.get(0, 0))
+        sim = Simulator(self.config, 0, self.base_state, self.worker_episodes.get(0, 0), self._pianist_base_config())
         while self._running():
             sim.acting.actor.load_state_dict(layers.export_actor_state(self.learner.actor))
             previous = self.steps
@@ -389,7 +417,8 @@ class Trainer:
         procs = [
             ctx.Process(
                 target=worker_main,
-                args=(cfg, w, self.base_state, self.worker_episodes.get(w, 0), shared, version, lock, allowed, produced, out_queue, stop),
+                args=(cfg, w, self.base_state, self.worker_episodes.get(w, 0), shared, version, lock, allowed, produced, out_queue, stop,
+                      self._pianist_base_config()),
                 daemon=True,
             )
             for w in range(cfg.workers)

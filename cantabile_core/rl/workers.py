@@ -26,13 +26,16 @@ from cantabile_core.rl.config import TrainConfig
 class Acting:
     """What a simulation worker needs to act: the actor (and a frozen base, for a residual)."""
 
-    def __init__(self, env: CantabileEnv, config: TrainConfig, base_state: Optional[dict]):
+    def __init__(self, env: CantabileEnv, config: TrainConfig, base_state: Optional[dict],
+                 base_config: Optional[dict] = None):
         self.env = env
         self.residual = config.method == "residual"
         act_dim = env.action_dim
         if self.residual:
             if config.kinematic_base:
                 base = checkpoints.kinematic_base(env)
+            elif base_config is not None:  # a pianist base (a rehearsal): base_state holds its corrections
+                base = checkpoints.pianist_base(env, base_config, base_state)
             else:
                 base = sac_lib.Actor(env.observation_dim, act_dim, env.action_low, env.action_high, config.sac)
                 base.load_state_dict(base_state)
@@ -70,11 +73,12 @@ def episode_seed(seed: int, worker: int, episode: int) -> int:
 class Simulator:
     """Steps one environment with the current actor, yielding transitions."""
 
-    def __init__(self, config: TrainConfig, worker: int, base_state: Optional[dict], episode: int = 0):
+    def __init__(self, config: TrainConfig, worker: int, base_state: Optional[dict], episode: int = 0,
+                 base_config: Optional[dict] = None):
         torch.set_num_threads(1)
         self.config, self.worker = config, worker
         self.env = CantabileEnv(config.load_song(), config.task_config(), seed=config.seed)
-        self.acting = Acting(self.env, config, base_state)
+        self.acting = Acting(self.env, config, base_state, base_config)
         self.rng = np.random.default_rng(episode_seed(config.seed, worker, 10**6 + episode))
         self.episode = episode
         self._start_episode()
@@ -112,11 +116,12 @@ class Simulator:
         return transition
 
 
-def worker_main(config, worker, base_state, episode, shared, version, lock, allowed, produced, out_queue, stop):
+def worker_main(config, worker, base_state, episode, shared, version, lock, allowed, produced, out_queue, stop,
+                base_config=None):
     """Simulation process: step while credit lasts, pick up new actor weights, ship transitions."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the learner stops us
     try:
-        sim = Simulator(config, worker, base_state, episode)
+        sim = Simulator(config, worker, base_state, episode, base_config)
         seen_version = -1
         chunk: List[dict] = []
         parent = os.getppid()
