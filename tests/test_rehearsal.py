@@ -1,13 +1,15 @@
 """Rehearsal (`rehearsal.py`): corrections learnt by playing a song, kept as a checkpoint."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
 
-from cantabile_core import checkpoints, kinematic, rehearsal, rollout, songs
+from cantabile_core import checkpoints, evaluation, kinematic, rehearsal, rollout, songs
 from cantabile_core.cli import main as cli_main
 from cantabile_core.env import CantabileEnv, TaskConfig
+from cantabile_core.rl import train
 from conftest import embedded
 
 
@@ -139,10 +141,6 @@ def test_a_rehearsal_refuses_another_calibration_and_another_song(rehearsed, tmp
 def test_a_residual_learns_on_a_rehearsal_and_carries_its_corrections(rehearsed, tmp_path):
     """`--base` a rehearsal checkpoint: the residual's frozen base is the rehearsed pianist,
     its corrections travel in the residual's tensors, and a base rehearsed again is not resumed on."""
-    import shutil
-    from cantabile_core import evaluation
-    from cantabile_core.rl import train
-
     song, result, directory = rehearsed
     base_dir = tmp_path / "rehearsal"
     shutil.copytree(directory, base_dir)
