@@ -32,9 +32,7 @@ class Acting:
         self.residual = config.method == "residual"
         act_dim = env.action_dim
         if self.residual:
-            if config.kinematic_base:
-                base = checkpoints.kinematic_base(env)
-            elif base_config is not None:  # a pianist base (a rehearsal): base_state holds its corrections
+            if base_config is not None:  # a pianist base (kinematic, or a rehearsal: base_state holds its corrections)
                 base = checkpoints.pianist_base(env, base_config, base_state)
             else:
                 base = sac_lib.Actor(env.observation_dim, act_dim, env.action_low, env.action_high, config.sac)
