@@ -231,7 +231,11 @@ class Rehearsal:
     neighbours hold keys), and most strikes sound more than 8 off the probe's velocity; the
     error is the finger's context, so it repeats from one performance to the next and a correction
     learnt by playing the song carries over. Between two rehearsed intensities the
-    correction is interpolated, beyond them the nearest one's is used."""
+    correction is interpolated, beyond them the nearest one's is used.
+
+    Its strokes also say which finger plays each note: a rehearsal may have moved a note
+    the pianist did not sound in time to another finger of its hand
+    (`rehearsal.search_fingers`), and the pianist plays the notes with these fingers."""
 
     intensities: np.ndarray  # (k,) increasing
     strokes: np.ndarray  # (n, 3) int: finger, onset, key of each stroke rehearsed
@@ -251,13 +255,20 @@ class Rehearsal:
         return float(np.interp(intensity, self.intensities, self.offsets[:, i]))
 
     def check(self, strokes: Sequence["Stroke"]) -> None:
-        """A ValueError unless it was rehearsed on exactly these strokes (the same score
-        and fingering)."""
-        mine = {(s.finger, s.onset, s.key) for s in strokes}
-        if mine != set(self._index):
-            raise ValueError(f"it was rehearsed on other strokes ({len(self._index)} strokes, "
-                             f"{len(set(self._index) - mine)} of them not in this score's {len(mine)}: "
+        """A ValueError unless it was rehearsed on exactly these notes (onset, key: the same
+        score, and a fingering that plays the same notes)."""
+        mine = {(s.onset, s.key) for s in strokes}
+        rehearsed = {(int(onset), int(key)) for _, onset, key in self.strokes}
+        if mine != rehearsed:
+            raise ValueError(f"it was rehearsed on other strokes ({len(rehearsed)} strokes, "
+                             f"{len(rehearsed - mine)} of them not in this score's {len(mine)}: "
                              "another score or fingering)")
+
+    def fingered(self, strokes: Sequence["Stroke"]) -> List["Stroke"]:
+        """`strokes` played with the fingers it was rehearsed with (`check`ed first)."""
+        self.check(strokes)
+        finger = {(int(onset), int(key)): int(f) for f, onset, key in self.strokes}
+        return [dataclasses.replace(s, finger=finger[(s.onset, s.key)]) for s in strokes]
 
 
 def note_runs(active: np.ndarray) -> List[Tuple[int, int, int]]:
@@ -600,7 +611,7 @@ class KinematicPianist:
             self.strokes = strokes_discovered(targets, self.key_points, self.press_offsets)
         self.fingering_mode = mode
         if rehearsal is not None:
-            rehearsal.check(self.strokes)
+            self.strokes = rehearsal.fingered(self.strokes)
         self.rehearsal = rehearsal
         self._by_finger: List[List[Stroke]] = [[s for s in self.strokes if s.finger == f] for f in range(10)]
         self._lift_steps = self._plan_lifts()

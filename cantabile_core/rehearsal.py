@@ -1,5 +1,6 @@
 """Rehearsal: the kinematic pianist plays a song again and again in the simulator and,
-note by note, corrects the velocity it aims each strike at by the error it heard.
+note by note, finds fingers that sound it and corrects the velocity it aims each strike at
+by the error it heard.
 
 This is iterative learning control on a repeated task. The strike calibration
 (`scripts/calibrate_strike.py`) is measured on one finger striking from rest; in a song
@@ -29,6 +30,14 @@ at every intensity it rehearses; the fingering with the better mean score (the s
 score) is the one it rehearses and replays. On nocturne the refingered one sounds 97 of
 117 notes against the labels' 117 and scores higher (Note F1 0.693 against 0.637 at
 c = 1); on twinkle and Clair de Lune the labels do.
+
+Then it searches, by playing, for fingers that sound what that fingering misses
+(`search_fingers`): each note that did not sound in its written step is tried on each
+other finger of its hand, and a change is kept only where it raises Note F1 + Onset F1.
+A fingering written for a human hand asks this one for what it cannot do (a thumb on a
+black key, a stretch past its reach), and whether another finger sounds the note depends
+on the passage around it, so only playing it tells. The velocities are then rehearsed
+on the fingers it kept.
 
 Rehearsing at a few intensities and interpolating between them (`kinematic.Rehearsal`)
 lets the intensity command move freely at run time. No network and no reward are
@@ -70,12 +79,15 @@ class Settings:
     limit: float = 40.0  # largest correction, MIDI velocity
     tolerance: float = 6.0  # errors this small are left alone (within tau = 8, so they stop moving)
     intensities: Sequence[float] = DEFAULT_INTENSITIES
+    finger_passes: int = 1  # passes of the search for fingers (`search_fingers`) before the velocities; 0: none
 
     def __post_init__(self):
         if self.iterations < 1:
             raise ValueError(f"iterations must be at least 1, got {self.iterations}")
         if not 0 < self.gain <= 1:
             raise ValueError(f"gain must be in (0, 1], got {self.gain}")
+        if self.finger_passes < 0:
+            raise ValueError(f"finger_passes must be at least 0, got {self.finger_passes}")
         if not 0 <= self.tolerance < self.limit:
             raise ValueError(f"tolerance must be at least 0 and below the limit {self.limit:g}, got {self.tolerance:g}")
         if not self.intensities or list(self.intensities) != sorted(set(self.intensities)):
@@ -92,6 +104,7 @@ class Result:
     env_steps: int = 0
     fingering: str = ""  # the pianist's (`kinematic.FINGERINGS`): the one it rehearsed with
     fingerings: Dict[str, Optional[float]] = field(default_factory=dict)  # each fingering tried -> its mean score uncorrected (None: no choice)
+    fingers: Optional[dict] = None  # what the search for fingers did (`search_fingers`); None: no search
     plan: Optional[kinematic.Plan] = None  # the plan it rehearsed on, and replays on
     settings: Optional[Settings] = None  # how
     env_spec: Optional[dict] = None  # the env it played in (`checkpoints.env_spec`)
@@ -144,24 +157,104 @@ def choose_fingering(song, settings: Settings, plan: kinematic.Plan,
     return scores, steps
 
 
+def _uncorrected(intensity: float, strokes: np.ndarray) -> kinematic.Rehearsal:
+    """A rehearsal that only fingers `strokes` (finger, onset, key) and corrects nothing."""
+    return kinematic.Rehearsal(np.array([intensity]), strokes, np.zeros((1, len(strokes))))
+
+
+def search_fingers(song, strokes: np.ndarray, plan: kinematic.Plan, fingering: str, intensity: float = 1.0,
+                   passes: int = 1, on_change: Optional[Callable[[dict], None]] = None) -> Tuple[np.ndarray, dict, int]:
+    """Searches, by playing the song, for fingers that sound more of it than the fingering
+    gives: `strokes` (n, 3: finger, onset, key) played at `intensity`, uncorrected. Each
+    pass takes the notes that did not sound in their written step, longest first, and
+    plays the song once with each other finger of that note's hand (never a thumb on a
+    black key: this hand's thumb cannot press one); the best of those is kept if it scores
+    higher than the fingering so far on Note F1 + Onset F1 (whether and when notes sound,
+    which is what a fingering decides; how loud is the velocity rehearsal's), and the
+    next note is tried on the fingering kept. Greedy coordinate ascent on a deterministic
+    simulation, so the score kept never falls.
+
+    A score's fingering is written for a human hand, and which finger sounds a note in
+    this one depends on its context in the passage (the hand's place, the keys its
+    neighbours hold, the other forearm), which only playing it shows: on Clair de Lune,
+    20 of the 79 labelled notes ask a thumb for a black key, and moving all of them to a
+    free finger of the hand lowered Note F1 (README). Returns the strokes kept, what the
+    search did (its scores, performances and each change) and the env steps it played."""
+    env = _envs(song, (intensity,), fingering)[intensity]
+    steps = 0
+
+    def play(table):
+        nonlocal steps
+        pianist = kinematic.KinematicPianist(env, plan=plan, fingering=fingering, rehearsal=_uncorrected(intensity, table))
+        played = rollout.rollout(env, pianist, seed=0)
+        steps += played.steps
+        scores = played.metrics(with_audio=False)
+        sounded = {(step, key) for step, key, _, _ in env.task.performance.onsets}
+        missed = [i for i, (_, onset, key) in enumerate(table) if (int(onset), int(key)) not in sounded]
+        return scores["note_f1"] + scores["onset_f1"], missed, pianist
+
+    table = np.array(strokes, dtype=np.int64).reshape(-1, 3)
+    best, missed, pianist = play(table)
+    black = pianist.key_is_black
+    frames = {(s.onset, s.key): s.release - s.onset for s in pianist.strokes}
+    record = {"intensity": intensity, "passes": 0, "performances": 1, "score_before": round(best, 4), "changed": []}
+    for _ in range(passes):
+        record["passes"] += 1
+        tried = sorted(missed, key=lambda i: (-frames[(int(table[i, 1]), int(table[i, 2]))], table[i, 1]))
+        kept_any = False
+        for i in tried:
+            finger, onset, key = (int(x) for x in table[i])
+            if i not in missed:  # sounded since, on a change kept for an earlier note
+                continue
+            hand = 5 * (finger // 5)
+            trials = []
+            for other in range(hand, hand + 5):
+                if other == finger or (other == hand and black[key]):
+                    continue
+                candidate = table.copy()
+                candidate[i, 0] = other
+                trials.append((*play(candidate), candidate, other))
+                record["performances"] += 1
+            total, now_missed, _, candidate, other = max(trials, key=lambda t: t[0])
+            if total > best:
+                best, missed, table, kept_any = total, now_missed, candidate, True
+                change = {"onset": onset, "key": key, "from": finger, "to": other, "score": round(total, 4),
+                          "performances": record["performances"]}
+                record["changed"].append(change)
+                if on_change is not None:
+                    on_change(change)
+        if not kept_any:
+            break
+    record["score_after"] = round(best, 4)
+    return table, record, steps
+
+
 def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", plan: Optional[kinematic.Plan] = None,
-             on_performance: Optional[Callable[[dict], None]] = None) -> Result:
+             on_performance: Optional[Callable[[dict], None]] = None,
+             on_fingers: Optional[Callable[[dict], None]] = None) -> Result:
     """Rehearses `song` at each of the settings' intensities, with the fingering that
-    plays it best uncorrected (`choose_fingering`) when `fingering` is auto;
-    `on_performance(row)` sees each performance's scores as it is played."""
+    plays it best uncorrected (`choose_fingering`) when `fingering` is auto, its fingers
+    first searched for at the rehearsed intensity nearest 1 (`search_fingers`, unless the
+    settings ask for no pass); `on_performance(row)` sees each performance's scores as it
+    is played, `on_fingers(change)` each change of finger the search keeps."""
     plan = plan or kinematic.PLAN
     result = Result(rehearsal=None, plan=plan, settings=settings)
     result.fingerings, result.env_steps = choose_fingering(song, settings, plan, fingering)
     result.fingering = max(result.fingerings, key=lambda f: result.fingerings[f] or 0.0)
     envs = _envs(song, settings.intensities, result.fingering)
-    strokes = None
+    first = envs[settings.intensities[0]]
+    result.env_spec = checkpoints.env_spec(first)
+    strokes = np.array([(s.finger, s.onset, s.key) for s in kinematic.KinematicPianist(first, plan=plan, fingering=result.fingering).strokes],
+                       dtype=np.int64).reshape(-1, 3)
+    if settings.finger_passes:
+        nearest = min(settings.intensities, key=lambda c: abs(c - 1.0))
+        strokes, result.fingers, steps = search_fingers(song, strokes, plan, result.fingering, nearest,
+                                                         settings.finger_passes, on_fingers)
+        result.env_steps += steps
     offsets = []
     for c in settings.intensities:
         env = envs[c]
-        pianist = kinematic.KinematicPianist(env, plan=plan, fingering=result.fingering)
-        if strokes is None:
-            strokes = np.array([(s.finger, s.onset, s.key) for s in pianist.strokes], dtype=np.int64).reshape(-1, 3)
-            result.env_spec = checkpoints.env_spec(env)
+        pianist = kinematic.KinematicPianist(env, plan=plan, fingering=result.fingering, rehearsal=_uncorrected(c, strokes))
         keys = [tuple(int(x) for x in row) for row in strokes]
         aim = {k: 0.0 for k in keys}
         gain = {k: settings.gain for k in keys}
@@ -219,6 +312,7 @@ def save(directory: Path, song, result: Result) -> Path:
                                "kinematic": kinematic.fingerprint(plan)},
                       "settings": {**asdict(settings), "intensities": list(settings.intensities)},
                       "chosen": {str(c): i for c, i in result.chosen.items()},
+                      "fingers": result.fingers,
                       "fingerings": {k: (None if v is None else round(v, 4)) for k, v in result.fingerings.items()}},
         "device": "cpu",
         "host": {"cpus": os.cpu_count(), "machine": platform.machine(), "cpu_model": hardware.cpu_info()["model"]},

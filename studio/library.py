@@ -288,6 +288,8 @@ class Library:
             return None
         method = method_label(config)
         refingered = ", refingered for its hands" if checkpoints.rehearsed_fingering(config) == "refingered" else ""
+        moved = len(((config.get("rehearsal") or {}).get("fingers") or {}).get("changed", ()))
+        refingered += f", {moved} note{'s' * (moved != 1)} moved to other fingers" if moved else ""
         what = (f"the kinematic pianist, rehearsed{refingered} ({config['steps']:,} simulated steps)" if config.get("rehearsal")
                 else f"{method}, {config['steps']:,} steps")
         return PolicyEntry(pid, f"{label}: {what}", method, int(config["steps"]), source, path)

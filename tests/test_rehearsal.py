@@ -27,6 +27,10 @@ def test_corrections_interpolate_between_rehearsed_intensities_and_hold_beyond()
     assert r.offset(_stroke(2, 10, 40), 1.0) == 0.0  # a stroke it never rehearsed
     with pytest.raises(ValueError, match="other strokes"):
         r.check([_stroke(1, 10, 40)])
+    # it plays each note with the finger it rehearsed it with
+    assert [s.finger for s in r.fingered([_stroke(2, 10, 40), _stroke(6, 12, 30)])] == [1, 6]
+    with pytest.raises(ValueError, match="other strokes"):
+        r.fingered([_stroke(1, 10, 40), _stroke(6, 13, 30)])
     with pytest.raises(ValueError, match="increasing intensities"):
         kinematic.Rehearsal(np.array([1.0, 0.5]), np.array([[1, 10, 40]]), np.zeros((2, 1)))
 
@@ -40,14 +44,16 @@ def test_settings_refuse_what_cannot_be_rehearsed():
         rehearsal.Settings(iterations=0)
     with pytest.raises(ValueError, match="tolerance must be at least 0"):
         rehearsal.Settings(tolerance=-1)
+    with pytest.raises(ValueError, match="finger_passes must be at least 0"):
+        rehearsal.Settings(finger_passes=-1)
 
 
 @pytest.fixture(scope="module")
 def rehearsed(tmp_path_factory):
-    """Twinkle rehearsed at c = 1 for two performances (the second is the corrected one): the
-    first two performances of its shipped rehearsal at c = 1, as the simulation is deterministic."""
+    """Twinkle rehearsed at c = 1 for two performances (the second is the corrected one), on
+    its fingering as chosen (no search for fingers)."""
     song = songs.load("twinkle")
-    settings = rehearsal.Settings(iterations=2, intensities=(1.0,))
+    settings = rehearsal.Settings(iterations=2, intensities=(1.0,), finger_passes=0)
     result = rehearsal.rehearse(song, settings)
     directory = rehearsal.save(tmp_path_factory.mktemp("rehearsal") / "twinkle", song, result)
     return song, result, directory
@@ -175,17 +181,53 @@ def test_a_residual_learns_on_a_rehearsal_and_carries_its_corrections(rehearsed,
     assert not (tmp_path / "n" / checkpoints.CONFIG).exists()
 
 
+@pytest.mark.slow
+def test_a_search_for_fingers_keeps_what_sounds_more_and_the_rehearsal_replays_it(tmp_path):
+    """Twinkle rehearsed at c = 1 with one pass of the search for fingers, then one
+    performance: each finger the search changed raised Note F1 + Onset F1, never puts a
+    thumb on a black key, and the checkpoint plays the notes with those fingers."""
+    song = songs.load("twinkle")
+    result = rehearsal.rehearse(song, rehearsal.Settings(iterations=1, intensities=(1.0,), finger_passes=1))
+    search = result.fingers
+    changed = search["changed"]
+    assert search["intensity"] == 1.0 and search["passes"] == 1
+    # Measured (plan 7): the labels score 1.672 uncorrected; three changes raise it to 1.797 (the last in the 21st performance).
+    assert changed and search["score_after"] > search["score_before"]
+    assert [c["score"] for c in changed] == sorted(c["score"] for c in changed) and changed[-1]["score"] == search["score_after"]
+    labelled = {(s.onset, s.key): s.finger for s in kinematic.strokes_from_labels(
+        CantabileEnv(song, TaskConfig(intensity=1.0), seed=0).task.targets)}
+    fingers = {(int(o), int(k)): int(f) for f, o, k in result.rehearsal.strokes}
+    moved = {note for note in fingers if fingers[note] != labelled[note]}
+    assert moved == {(c["onset"], c["key"]) for c in changed}
+    for c in changed:
+        assert labelled[(c["onset"], c["key"])] == c["from"] and fingers[(c["onset"], c["key"])] == c["to"]
+        assert c["to"] // 5 == c["from"] // 5  # the same hand
+    # The one performance at c = 1 is uncorrected, on the fingers the search kept: its score.
+    (performance,) = result.history
+    assert performance["note_f1"] + performance["onset_f1"] == pytest.approx(search["score_after"], abs=1e-4)
+    directory = rehearsal.save(tmp_path / "twinkle", song, result)
+    assert checkpoints.read_config(directory)["rehearsal"]["fingers"] == search
+    env, policy = rollout.build_policy(directory, song, 1.0)
+    assert {(s.onset, s.key): s.finger for s in policy.strokes} == fingers
+    assert not any(c["to"] % 5 == 0 and policy.key_is_black[c["key"]] for c in changed)  # no thumb on a black key
+    scores = rollout.rollout(env, policy).metrics(with_audio=False)
+    assert (scores["note_f1"], scores["onset_f1"]) == (performance["note_f1"], performance["onset_f1"])
+
+
 def test_cli_rehearse_names_bad_intensities(capsys, tmp_path):
     assert cli_main(["rehearse", "--song", "twinkle", "--intensities", "1.5", "1.0", "--out", str(tmp_path)]) == 2
     assert "distinct and increasing" in capsys.readouterr().err
     assert cli_main(["rehearse", "--song", "twinkle", "--tolerance", "-1", "--out", str(tmp_path)]) == 2
     assert "tolerance must be at least 0" in capsys.readouterr().err
+    assert cli_main(["rehearse", "--song", "twinkle", "--finger-passes", "-1", "--out", str(tmp_path)]) == 2
+    assert "finger_passes must be at least 0" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
 
 
 def test_cli_rehearse_writes_a_checkpoint_that_eval_scores(capsys, tmp_path):
     out = tmp_path / "rehearsed"
-    assert cli_main(["rehearse", "--song", "twinkle", "--iterations", "1", "--intensities", "1", "--out", str(out)]) == 0
+    assert cli_main(["rehearse", "--song", "twinkle", "--iterations", "1", "--intensities", "1", "--finger-passes", "0",
+                     "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     kinematic_row = next(r for r in embedded()["songs"]["twinkle"]["rows"] if r["method"] == "kinematic")
     assert f"c 1.00 performance  0: Note F1 {kinematic_row['note_f1']:.3f}" in printed and f"checkpoint: {out}" in printed
@@ -204,6 +246,7 @@ def test_cli_help_names_the_default_settings():
     assert f"default {rehearsal.Settings().iterations}," in helps["iterations"]
     assert "default " + " ".join(f"{c:g}" for c in rehearsal.Settings().intensities) in helps["intensities"]
     assert f"default {rehearsal.Settings().tolerance:g}," in helps["tolerance"]
+    assert f"default {rehearsal.Settings().finger_passes}," in helps["finger_passes"]
 
 
 def test_cli_offers_the_pianists_fingerings():

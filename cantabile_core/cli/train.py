@@ -55,6 +55,9 @@ def add_commands(sub) -> None:
                    help="the score's labels; the labels' hands with the fingers planned for this hand (refingered); "
                         "planned without the labels (ot); default: whichever of labels and refingered plays the "
                         "song better, for a song with labels")
+    p.add_argument("--finger-passes", type=int, default=None,
+                   help="passes of the search for fingers that sound the notes the fingering misses, before the "
+                        "velocities are rehearsed (default 1, rehearsal.Settings; 0: play the fingering as it is)")
     p.add_argument("--quiet", action="store_true", help="do not print a line per performance")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=cmd_rehearse)
@@ -107,7 +110,7 @@ def cmd_rehearse(args) -> int:
 
     song = load_song(args.song)
     try:
-        given = {"iterations": args.iterations, "tolerance": args.tolerance,
+        given = {"iterations": args.iterations, "tolerance": args.tolerance, "finger_passes": args.finger_passes,
                  "intensities": tuple(args.intensities) if args.intensities else None}
         settings = rehearsal.Settings(**{k: v for k, v in given.items() if v is not None})
     except ValueError as error:
@@ -119,7 +122,12 @@ def cmd_rehearse(args) -> int:
                   f"Onset F1 {row['onset_f1']:.3f}  Velocity F1 {row['velocity_f1']:.3f}  "
                   f"on time {row['on_time']}, within 8 of g_cmd {row['within_8']}", flush=True)
 
-    result = rehearsal.rehearse(song, settings, fingering=args.fingering, on_performance=show)
+    def moved(change):
+        if not args.quiet:
+            print(f"fingers: key {change['key']} at step {change['onset']} from finger {change['from']} to "
+                  f"{change['to']}: Note F1 + Onset F1 {change['score']:.3f} ({change['performances']} performances)", flush=True)
+
+    result = rehearsal.rehearse(song, settings, fingering=args.fingering, on_performance=show, on_fingers=moved)
     out = rehearsal.save(args.out, song, result)
     kept = ", ".join(f"c {c:g}: performance {i}" for c, i in result.chosen.items())
     print(f"kept {kept}\ncheckpoint: {out}")
