@@ -302,7 +302,9 @@ def rehearsal_note(rows, sweeps) -> str:
     reh = next((r for r in rows if r["method"] == rehearsal.METHOD), None)
     if reh is None:
         return ""
-    fingering = checkpoints.rehearsed_fingering(checkpoints.read_config(ROOT / reh["checkpoint"]))
+    config = checkpoints.read_config(ROOT / reh["checkpoint"])
+    fingering = checkpoints.rehearsed_fingering(config)
+    moved = len((config["rehearsal"].get("fingers") or {}).get("changed", ()))
     base = "kinematic_refingered" if fingering == "refingered" else "kinematic"
     kin = next((r for r in rows if r["method"] == base), None)
     if kin is None:
@@ -315,8 +317,10 @@ def rehearsal_note(rows, sweeps) -> str:
              else f"; intensity slope {_f(slopes['kinematic'])} -> {_f(slope)}")
     chose = (" It plays refingered (the labels' hands, the fingers planned for this hand), which scored better "
              "uncorrected than the labels, so it is compared with `kinematic_refingered`." if base != "kinematic" else "")
+    searched = (f", after playing each note it missed on the other fingers of its hand and moving {moved} of them "
+                f"where that sounded more (`rehearsal.search_fingers`)" if moved else "")
     return (f"The rehearsed kinematic pianist (`kinematic_rehearsed`: the same controller, each strike's velocity "
-            f"corrected by what it heard in {reh['train_steps']:,} env steps of its own performances, "
+            f"corrected by what it heard in {reh['train_steps']:,} env steps of its own performances{searched}, "
             f"`cantabile rehearse`) against the kinematic pianist at c = 1: " + ", ".join(parts) + swept + "." + chose)
 
 

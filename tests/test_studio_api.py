@@ -62,11 +62,12 @@ def test_state_and_roll(client, studio):
     assert state["waiting"] and state["step"] == 0 and not state["playing"]
     assert client.post("/api/control", json={"action": "play"}).json()["waiting"] is False
     assert state["song"] == "twinkle" and state["steps"] == 158
-    # Twinkle's rehearsal ships (the score-driven pianist, its strikes corrected, no network),
-    # and it is offered; the kinematic pianist's Note F1 is the higher (0.890 against 0.888,
-    # note_f1.json), so the kinematic pianist plays by default.
-    assert state["policy"] == "kinematic" and state["has_policy"]
-    assert "shipped:kinematic_rehearsed" in [p["id"] for p in studio.library.as_dicts("twinkle")]
+    # Twinkle's rehearsal ships (the score-driven pianist, its strikes corrected and three notes
+    # moved to other fingers, no network); its Note F1 is the highest (0.913 against the kinematic
+    # pianist's 0.890, note_f1.json), so it plays by default, and the kinematic pianist is offered.
+    assert state["policy"] == "shipped:kinematic_rehearsed" and state["has_policy"]
+    offered = {p["id"]: p["label"] for p in studio.library.as_dicts("twinkle")}
+    assert "kinematic" in offered and "3 notes moved to other fingers" in offered["shipped:kinematic_rehearsed"]
     roll = client.get("/api/roll").json()
     assert len(roll["notes"]) == 34 and all(n["target"] == n["written"] for n in roll["notes"])
 
