@@ -180,7 +180,7 @@ def test_no_request_path_reaches_the_filesystem(client):
 def test_exports_are_named_and_valid(client):
     r = client.get("/api/export/midi")
     assert r.status_code == 200 and r.content[:4] == b"MThd"
-    assert 'filename="twinkle_kinematic_c' in r.headers["content-disposition"]  # the default policy
+    assert 'filename="twinkle_shipped_kinematic_rehearsed_c' in r.headers["content-disposition"]  # the default policy
     r = client.get("/api/export/wav")
     assert r.status_code == 200 and r.content[:4] == b"RIFF"
 
