@@ -88,6 +88,12 @@ def rehearsed_fingering(config: dict) -> str:
     return fingering if fingering in kinematic.FINGERINGS else "auto"
 
 
+def fingers_moved(config: dict) -> int:
+    """How many notes a rehearsal moved to other fingers (`rehearsal.search_fingers`; 0 for
+    a rehearsal that did not search, or a checkpoint that is no rehearsal)."""
+    return len(((config.get("rehearsal") or {}).get("fingers") or {}).get("changed", ()))
+
+
 def rehearsed_pianist(env, config: dict, tensors: Dict[str, torch.Tensor]):
     """The kinematic pianist a rehearsal checkpoint describes, for `env`."""
     return _rehearsed(env, config["rehearsal"]["base"], rehearsed_fingering(config), tensors)

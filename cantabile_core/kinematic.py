@@ -247,6 +247,7 @@ class Rehearsal:
             raise ValueError(f"a rehearsal needs increasing intensities and offsets of shape ({k}, {n}); "
                              f"got intensities {list(self.intensities)} and offsets {self.offsets.shape}")
         object.__setattr__(self, "_index", {tuple(int(x) for x in row): i for i, row in enumerate(self.strokes)})
+        object.__setattr__(self, "_finger", {(onset, key): finger for finger, onset, key in self._index})
 
     def offset(self, stroke: "Stroke", intensity: float) -> float:
         i = self._index.get((stroke.finger, stroke.onset, stroke.key))
@@ -258,7 +259,7 @@ class Rehearsal:
         """A ValueError unless it was rehearsed on exactly these notes (onset, key: the same
         score, and a fingering that plays the same notes)."""
         mine = {(s.onset, s.key) for s in strokes}
-        rehearsed = {(int(onset), int(key)) for _, onset, key in self.strokes}
+        rehearsed = set(self._finger)
         if mine != rehearsed:
             raise ValueError(f"it was rehearsed on other strokes ({len(rehearsed)} strokes, "
                              f"{len(rehearsed - mine)} of them not in this score's {len(mine)}: "
@@ -267,8 +268,7 @@ class Rehearsal:
     def fingered(self, strokes: Sequence["Stroke"]) -> List["Stroke"]:
         """`strokes` played with the fingers it was rehearsed with (`check`ed first)."""
         self.check(strokes)
-        finger = {(int(onset), int(key)): int(f) for f, onset, key in self.strokes}
-        return [dataclasses.replace(s, finger=finger[(s.onset, s.key)]) for s in strokes]
+        return [dataclasses.replace(s, finger=self._finger[(s.onset, s.key)]) for s in strokes]
 
 
 def note_runs(active: np.ndarray) -> List[Tuple[int, int, int]]:

@@ -162,10 +162,10 @@ def _uncorrected(intensity: float, strokes: np.ndarray) -> kinematic.Rehearsal:
     return kinematic.Rehearsal(np.array([intensity]), strokes, np.zeros((1, len(strokes))))
 
 
-def search_fingers(song, strokes: np.ndarray, plan: kinematic.Plan, fingering: str, intensity: float = 1.0,
+def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan, fingering: str,
                    passes: int = 1, on_change: Optional[Callable[[dict], None]] = None) -> Tuple[np.ndarray, dict, int]:
-    """Searches, by playing the song, for fingers that sound more of it than the fingering
-    gives: `strokes` (n, 3: finger, onset, key) played at `intensity`, uncorrected. Each
+    """Searches, by playing the song in `env`, for fingers that sound more of it than the
+    fingering gives: `strokes` (n, 3: finger, onset, key) played at the env's intensity, uncorrected. Each
     pass takes the notes that did not sound in their written step, longest first, and
     plays the song once with each other finger of that note's hand (never a thumb on a
     black key: this hand's thumb cannot press one); the best of those is kept if it scores
@@ -180,7 +180,7 @@ def search_fingers(song, strokes: np.ndarray, plan: kinematic.Plan, fingering: s
     20 of the 79 labelled notes ask a thumb for a black key, and moving all of them to a
     free finger of the hand lowered Note F1 (README). Returns the strokes kept, what the
     search did (its scores, performances and each change) and the env steps it played."""
-    env = _envs(song, (intensity,), fingering)[intensity]
+    intensity = env.task.intensity
     steps = 0
 
     def play(table):
@@ -248,7 +248,7 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
                        dtype=np.int64).reshape(-1, 3)
     if settings.finger_passes:
         nearest = min(settings.intensities, key=lambda c: abs(c - 1.0))
-        strokes, result.fingers, steps = search_fingers(song, strokes, plan, result.fingering, nearest,
+        strokes, result.fingers, steps = search_fingers(envs[nearest], strokes, plan, result.fingering,
                                                          settings.finger_passes, on_fingers)
         result.env_steps += steps
     offsets = []

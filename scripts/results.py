@@ -304,7 +304,7 @@ def rehearsal_note(rows, sweeps) -> str:
         return ""
     config = checkpoints.read_config(ROOT / reh["checkpoint"])
     fingering = checkpoints.rehearsed_fingering(config)
-    moved = len((config["rehearsal"].get("fingers") or {}).get("changed", ()))
+    moved = checkpoints.fingers_moved(config)
     base = "kinematic_refingered" if fingering == "refingered" else "kinematic"
     kin = next((r for r in rows if r["method"] == base), None)
     if kin is None:

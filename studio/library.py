@@ -288,7 +288,7 @@ class Library:
             return None
         method = method_label(config)
         refingered = ", refingered for its hands" if checkpoints.rehearsed_fingering(config) == "refingered" else ""
-        moved = len(((config.get("rehearsal") or {}).get("fingers") or {}).get("changed", ()))
+        moved = checkpoints.fingers_moved(config)
         refingered += f", {moved} note{'s' * (moved != 1)} moved to other fingers" if moved else ""
         what = (f"the kinematic pianist, rehearsed{refingered} ({config['steps']:,} simulated steps)" if config.get("rehearsal")
                 else f"{method}, {config['steps']:,} steps")
