@@ -88,10 +88,19 @@ def rehearsed_fingering(config: dict) -> str:
     return fingering if fingering in kinematic.FINGERINGS else "auto"
 
 
+def _search_changes(config: dict) -> list:
+    return list(((config.get("rehearsal") or {}).get("fingers") or {}).get("changed", ()))
+
+
 def fingers_moved(config: dict) -> int:
     """How many notes a rehearsal moved to other fingers (`rehearsal.search_fingers`; 0 for
     a rehearsal that did not search, or a checkpoint that is no rehearsal)."""
-    return len(((config.get("rehearsal") or {}).get("fingers") or {}).get("changed", ()))
+    return sum(change.get("from") is not None for change in _search_changes(config))
+
+
+def notes_added(config: dict) -> int:
+    """How many notes the fingering left out that a rehearsal's search found a finger for."""
+    return sum(change.get("from") is None for change in _search_changes(config))
 
 
 def rehearsed_pianist(env, config: dict, tensors: Dict[str, torch.Tensor]):

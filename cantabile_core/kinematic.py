@@ -46,7 +46,7 @@ g_cmd by what the pianist heard it sound at in its own performances.
 from dataclasses import dataclass, field
 import dataclasses
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 import bisect
 import hashlib
 import json
@@ -192,6 +192,15 @@ PLANS[6] = dataclasses.replace(PLANS[5], version=6, start_steps=2, calibration_f
 # Clair de Lune 0.661 / 0.506 -> 0.669 / 0.568.
 PLANS[7] = dataclasses.replace(PLANS[6], version=7, hold_to_release=2, hold_depth=0.03, strike_align=0.0105,
                                calibration_file="strike_calibration_7.json")
+# 8: plan 7, and a black key is pressed 3 cm in front of its centre, 1.5 cm behind its
+# front edge (not 1.5 cm in front of the centre): its spring needs 0.21 N m about the hinge
+# at the bottom, 3.5 N on the fingertip at the old point and 2.8 N here, and the weak
+# finger servos held black keys below the pressed threshold (a left index's key 47 in Clair
+# de Lune sank back to 70-94% of its travel). At c = 1, Note F1 / Onset F1, refingered
+# nocturne 0.693 / 0.525 -> 0.719 / 0.544, Clair de Lune 0.648 / 0.609 -> 0.696 / 0.671
+# (twinkle has no black keys). It plays on plan 7's strike calibration: the probe strikes
+# white keys only (measured again on plan 8, the file came out byte-identical).
+PLANS[8] = dataclasses.replace(PLANS[7], version=8, black_press_x=0.03)
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
 
@@ -234,8 +243,9 @@ class Rehearsal:
     correction is interpolated, beyond them the nearest one's is used.
 
     Its strokes also say which finger plays each note: a rehearsal may have moved a note
-    the pianist did not sound in time to another finger of its hand
-    (`rehearsal.search_fingers`), and the pianist plays the notes with these fingers."""
+    the pianist did not sound in time to another finger, and given a finger to a note the
+    fingering left out (`rehearsal.search_fingers`); the pianist plays these notes with
+    these fingers."""
 
     intensities: np.ndarray  # (k,) increasing
     strokes: np.ndarray  # (n, 3) int: finger, onset, key of each stroke rehearsed
@@ -255,20 +265,29 @@ class Rehearsal:
             return 0.0
         return float(np.interp(intensity, self.intensities, self.offsets[:, i]))
 
-    def check(self, strokes: Sequence["Stroke"]) -> None:
-        """A ValueError unless it was rehearsed on exactly these notes (onset, key: the same
-        score, and a fingering that plays the same notes)."""
+    def check(self, strokes: Sequence["Stroke"], written: Iterable[Tuple[int, int]] = ()) -> None:
+        """A ValueError unless it was rehearsed on these notes (onset, key: the same score,
+        and a fingering that plays the same notes), and perhaps on some of the score's other
+        `written` notes (onset, key): notes the fingering left out that the search for
+        fingers found a finger for."""
         mine = {(s.onset, s.key) for s in strokes}
         rehearsed = set(self._finger)
-        if mine != rehearsed:
+        missing, foreign = mine - rehearsed, rehearsed - mine - set(written)
+        if missing or foreign:
             raise ValueError(f"it was rehearsed on other strokes ({len(rehearsed)} strokes, "
-                             f"{len(rehearsed - mine)} of them not in this score's {len(mine)}: "
-                             "another score or fingering)")
+                             f"{len(foreign)} of them not in this score's {len(mine)}, {len(missing)} of "
+                             "those not rehearsed: another score or fingering)")
 
-    def fingered(self, strokes: Sequence["Stroke"]) -> List["Stroke"]:
-        """`strokes` played with the fingers it was rehearsed with (`check`ed first)."""
-        self.check(strokes)
-        return [dataclasses.replace(s, finger=self._finger[(s.onset, s.key)]) for s in strokes]
+    def fingered(self, strokes: Sequence["Stroke"], targets=None) -> List["Stroke"]:
+        """`strokes` played with the fingers it was rehearsed with (`check`ed first), and the
+        notes of the score (`targets`) that the fingering left out and the rehearsal plays."""
+        written = {} if targets is None else {(onset, key): release for key, onset, release in note_runs(targets.active)}
+        self.check(strokes, written)
+        played = [dataclasses.replace(s, finger=self._finger[(s.onset, s.key)]) for s in strokes]
+        mine = {(s.onset, s.key) for s in strokes}
+        played += [Stroke(finger, key, onset, written[(onset, key)], int(targets.onset_velocity[onset, key]))
+                   for (onset, key), finger in self._finger.items() if (onset, key) not in mine]
+        return sorted(played, key=lambda s: (s.onset, s.key))
 
 
 def note_runs(active: np.ndarray) -> List[Tuple[int, int, int]]:
@@ -611,7 +630,7 @@ class KinematicPianist:
             self.strokes = strokes_discovered(targets, self.key_points, self.press_offsets)
         self.fingering_mode = mode
         if rehearsal is not None:
-            self.strokes = rehearsal.fingered(self.strokes)
+            self.strokes = rehearsal.fingered(self.strokes, targets)
         self.rehearsal = rehearsal
         self._by_finger: List[List[Stroke]] = [[s for s in self.strokes if s.finger == f] for f in range(10)]
         self._lift_steps = self._plan_lifts()

@@ -162,24 +162,48 @@ def _uncorrected(intensity: float, strokes: np.ndarray) -> kinematic.Rehearsal:
     return kinematic.Rehearsal(np.array([intensity]), strokes, np.zeros((1, len(strokes))))
 
 
+# m across the keys: the search for fingers also tries a note on the other hand's fingers
+# (and a note the fingering left out on any finger) whose place on the hand, where the hand
+# is planned to be at the note's onset, lies within this of the key (three and a half white keys).
+SEARCH_REACH = 0.08
+
+
+def candidate_fingers(pianist: kinematic.KinematicPianist, onset: int, key: int, finger: Optional[int],
+                      reach: float = SEARCH_REACH) -> List[int]:
+    """The fingers the search for fingers tries for the note (onset, key) now on `finger`
+    (None: a note the fingering left out): every other finger of its hand, and each finger
+    of either hand whose place (on the hand, where `pianist` plans the hand at the onset)
+    lies within `reach` across the keys of the key; never a thumb on a black key."""
+    near = {f for f in range(10)
+            if abs(pianist.key_points[key, 1] - pianist.press_offsets[f, 1] - pianist.hand_shift(f, onset)) <= reach}
+    own = set() if finger is None else set(range(5 * (finger // 5), 5 * (finger // 5) + 5))
+    return [f for f in sorted(own | near) if f != finger and not (f % 5 == 0 and pianist.key_is_black[key])]
+
+
 def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan, fingering: str,
-                   passes: int = 1, on_change: Optional[Callable[[dict], None]] = None) -> Tuple[np.ndarray, dict, int]:
+                   passes: int = 1, on_change: Optional[Callable[[dict], None]] = None,
+                   reach: float = SEARCH_REACH) -> Tuple[np.ndarray, dict, int]:
     """Searches, by playing the song in `env`, for fingers that sound more of it than the
-    fingering gives: `strokes` (n, 3: finger, onset, key) played at the env's intensity, uncorrected. Each
-    pass takes the notes that did not sound in their written step, longest first, and
-    plays the song once with each other finger of that note's hand (never a thumb on a
-    black key: this hand's thumb cannot press one); the best of those is kept if it scores
-    higher than the fingering so far on Note F1 + Onset F1 (whether and when notes sound,
-    which is what a fingering decides; how loud is the velocity rehearsal's), and the
-    next note is tried on the fingering kept. Greedy coordinate ascent on a deterministic
-    simulation, so the score kept never falls.
+    fingering gives: `strokes` (n, 3: finger, onset, key) played at the env's intensity,
+    uncorrected. Each pass takes the written notes that did not sound in their written
+    step, longest first: those the fingering plays, and those it left out. It plays the
+    song once with each finger that might sound the note instead: every other finger of
+    its hand, and each finger of either hand whose place lies within `reach` across the
+    keys of the note's key at its onset, never a thumb on a black key (this hand's thumb
+    cannot press one). The best of those is kept if it scores higher than the fingering
+    so far on Note F1 + Onset F1 (whether and when notes sound, which is what a fingering
+    decides; how loud is the velocity rehearsal's), and the next note is tried on the
+    fingering kept. Greedy coordinate ascent on a deterministic simulation, so the score
+    kept never falls.
 
     A score's fingering is written for a human hand, and which finger sounds a note in
     this one depends on its context in the passage (the hand's place, the keys its
     neighbours hold, the other forearm), which only playing it shows: on Clair de Lune,
     20 of the 79 labelled notes ask a thumb for a black key, and moving all of them to a
-    free finger of the hand lowered Note F1 (README). Returns the strokes kept, what the
-    search did (its scores, performances and each change) and the env steps it played."""
+    free finger of the hand lowered Note F1 (README); where the hands play side by side,
+    the other hand may be nearer. Returns the strokes kept (a note added where a finger
+    was found for it), what the search did (its scores, performances and each change,
+    `from` None for a note added) and the env steps it played."""
     intensity = env.task.intensity
     steps = 0
 
@@ -190,35 +214,39 @@ def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan,
         steps += played.steps
         scores = played.metrics(with_audio=False)
         sounded = {(step, key) for step, key, _, _ in env.task.performance.onsets}
-        missed = [i for i, (_, onset, key) in enumerate(table) if (int(onset), int(key)) not in sounded]
+        missed = {(onset, key) for key, onset, _ in written if (onset, key) not in sounded}
         return scores["note_f1"] + scores["onset_f1"], missed, pianist
 
+    written = kinematic.note_runs(env.task.targets.active)
+    frames = {(onset, key): release - onset for key, onset, release in written}
     table = np.array(strokes, dtype=np.int64).reshape(-1, 3)
     best, missed, pianist = play(table)
-    black = pianist.key_is_black
-    frames = {(s.onset, s.key): s.release - s.onset for s in pianist.strokes}
-    record = {"intensity": intensity, "passes": 0, "performances": 1, "score_before": round(best, 4), "changed": []}
+    record = {"intensity": intensity, "passes": 0, "performances": 1, "reach": reach,
+              "score_before": round(best, 4), "changed": []}
     for _ in range(passes):
         record["passes"] += 1
-        tried = sorted(missed, key=lambda i: (-frames[(int(table[i, 1]), int(table[i, 2]))], table[i, 1]))
         kept_any = False
-        for i in tried:
-            finger, onset, key = (int(x) for x in table[i])
-            if i not in missed:  # sounded since, on a change kept for an earlier note
+        for note in sorted(missed, key=lambda n: (-frames[n], n)):
+            if note not in missed:  # sounded since, on a change kept for an earlier note
                 continue
-            hand = 5 * (finger // 5)
+            rows = {(int(o), int(k)): i for i, (_, o, k) in enumerate(table)}
+            i = rows.get(note)
+            finger = None if i is None else int(table[i, 0])
             trials = []
-            for other in range(hand, hand + 5):
-                if other == finger or (other == hand and black[key]):
-                    continue
-                candidate = table.copy()
-                candidate[i, 0] = other
+            for other in candidate_fingers(pianist, *note, finger, reach):
+                if i is None:
+                    candidate = np.vstack([table, [[other, *note]]])
+                else:
+                    candidate = table.copy()
+                    candidate[i, 0] = other
                 trials.append((*play(candidate), candidate, other))
                 record["performances"] += 1
-            total, now_missed, _, candidate, other = max(trials, key=lambda t: t[0])
+            if not trials:
+                continue
+            total, now_missed, now_pianist, candidate, other = max(trials, key=lambda t: t[0])
             if total > best:
-                best, missed, table, kept_any = total, now_missed, candidate, True
-                change = {"onset": onset, "key": key, "from": finger, "to": other, "score": round(total, 4),
+                best, missed, table, pianist, kept_any = total, now_missed, candidate, now_pianist, True
+                change = {"onset": note[0], "key": note[1], "from": finger, "to": other, "score": round(total, 4),
                           "performances": record["performances"]}
                 record["changed"].append(change)
                 if on_change is not None:
@@ -226,6 +254,7 @@ def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan,
         if not kept_any:
             break
     record["score_after"] = round(best, 4)
+    table = table[np.lexsort((table[:, 2], table[:, 1]))]  # by onset, then key, as a fingering lists them
     return table, record, steps
 
 

@@ -22,11 +22,13 @@ and how often a stroke sounds with its key within 1.5 cm across the keys of its 
 planned place on the hand and beyond it (the reach the planned fingering assumes).
 
     python scripts/diagnose_kinematic.py [--songs twinkle nocturne clair_de_lune] [--fingering auto|labels|ot] [--plan N]
+    python scripts/diagnose_kinematic.py --songs nocturne --checkpoint checkpoints/nocturne/kinematic_rehearsed
 """
 
 import argparse
 import collections
 import sys
+from pathlib import Path
 from typing import Dict, Optional
 
 import numpy as np
@@ -44,10 +46,18 @@ FRAME_CAUSES = ("a note never down", "before it went down (late)", "after it cam
                 "in between (let go and struck again)", "unwritten (a key down that no note asks for)")
 
 
-def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] = None) -> Dict[str, object]:
-    env, _ = rollout.build_policy("zero", songs.load(name))
-    env.reset()
-    pianist = kinematic.KinematicPianist(env, fingering=fingering, plan=plan)
+def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] = None,
+             checkpoint: Optional[Path] = None) -> Dict[str, object]:
+    """One rollout of the kinematic pianist on `plan`, or of the rehearsal in `checkpoint`."""
+    if checkpoint is not None:
+        env, pianist = rollout.build_policy(checkpoint, songs.load(name))
+        if not isinstance(pianist, kinematic.KinematicPianist):
+            raise SystemExit(f"{checkpoint} is not a rehearsal of the kinematic pianist: only those are diagnosed")
+        env.reset()
+    else:
+        env, _ = rollout.build_policy("zero", songs.load(name))
+        env.reset()
+        pianist = kinematic.KinematicPianist(env, fingering=fingering, plan=plan)
     model = env.physics.model
     forearms = {model.body("rh_shadow_hand/rh_forearm").id, model.body("lh_shadow_hand/lh_forearm").id}
     tips, slides, contact = [], [], []
@@ -177,10 +187,14 @@ def main(argv=None) -> int:
     parser.add_argument("--fingering", default="auto", choices=("auto", "labels", "ot"))
     parser.add_argument("--plan", type=int, default=kinematic.PLAN.version, choices=sorted(kinematic.PLANS),
                         help="the controller plan to diagnose (default: the current one)")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="diagnose this rehearsal (checkpoints/SONG/kinematic_rehearsed) instead; one song only")
     args = parser.parse_args(argv)
+    if args.checkpoint is not None and len(args.songs) != 1:
+        parser.error("--checkpoint diagnoses one song: give --songs with the rehearsal's song")
     total = collections.Counter()
     for name in args.songs:
-        d = diagnose(name, args.fingering, kinematic.PLANS[args.plan])
+        d = diagnose(name, args.fingering, kinematic.PLANS[args.plan], args.checkpoint)
         total += d["reach"]
         print(report(d), flush=True)
     if len(args.songs) > 1:

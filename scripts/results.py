@@ -304,7 +304,7 @@ def rehearsal_note(rows, sweeps) -> str:
         return ""
     config = checkpoints.read_config(ROOT / reh["checkpoint"])
     fingering = checkpoints.rehearsed_fingering(config)
-    moved = checkpoints.fingers_moved(config)
+    moved, added = checkpoints.fingers_moved(config), checkpoints.notes_added(config)
     base = "kinematic_refingered" if fingering == "refingered" else "kinematic"
     kin = next((r for r in rows if r["method"] == base), None)
     if kin is None:
@@ -317,8 +317,12 @@ def rehearsal_note(rows, sweeps) -> str:
              else f"; intensity slope {_f(slopes['kinematic'])} -> {_f(slope)}")
     chose = (" It plays refingered (the labels' hands, the fingers planned for this hand), which scored better "
              "uncorrected than the labels, so it is compared with `kinematic_refingered`." if base != "kinematic" else "")
-    searched = (f", after playing each note it missed on the other fingers of its hand and moving {moved} of them "
-                f"where that sounded more (`rehearsal.search_fingers`)" if moved else "")
+    found = " and ".join(part for part in (f"moving {moved} of them" if moved else "",
+                                           f"giving {added} that the fingering left out a finger" if added else "") if part)
+    reach = ((config.get("rehearsal") or {}).get("fingers") or {}).get("reach")
+    where = "the other fingers of its hand" + ("" if reach is None else f" and those of either hand within {reach * 100:g} cm")
+    searched = (f", after playing each note it missed on {where}, {found} where that sounded more "
+                f"(`rehearsal.search_fingers`)" if found else "")
     return (f"The rehearsed kinematic pianist (`kinematic_rehearsed`: the same controller, each strike's velocity "
             f"corrected by what it heard in {reh['train_steps']:,} env steps of its own performances{searched}, "
             f"`cantabile rehearse`) against the kinematic pianist at c = 1: " + ", ".join(parts) + swept + "." + chose)

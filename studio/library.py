@@ -290,6 +290,8 @@ class Library:
         refingered = ", refingered for its hands" if checkpoints.rehearsed_fingering(config) == "refingered" else ""
         moved = checkpoints.fingers_moved(config)
         refingered += f", {moved} note{'s' * (moved != 1)} moved to other fingers" if moved else ""
+        added = checkpoints.notes_added(config)
+        refingered += f", {added} note{'s' * (added != 1)} the fingering left out played" if added else ""
         what = (f"the kinematic pianist, rehearsed{refingered} ({config['steps']:,} simulated steps)" if config.get("rehearsal")
                 else f"{method}, {config['steps']:,} steps")
         return PolicyEntry(pid, f"{label}: {what}", method, int(config["steps"]), source, path)

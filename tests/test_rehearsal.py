@@ -35,6 +35,43 @@ def test_corrections_interpolate_between_rehearsed_intensities_and_hold_beyond()
         kinematic.Rehearsal(np.array([1.0, 0.5]), np.array([[1, 10, 40]]), np.zeros((2, 1)))
 
 
+def test_a_rehearsal_plays_a_note_the_fingering_left_out_on_the_finger_it_found():
+    env = CantabileEnv(songs.load("twinkle"), TaskConfig(intensity=1.0), seed=0)
+    targets = env.task.targets
+    labelled = kinematic.strokes_from_labels(targets)
+    left_out = max(labelled, key=lambda s: s.release - s.onset)
+    played = [s for s in labelled if s is not left_out]  # as a fingering that cannot play it gives
+    table = np.array([(s.finger, s.onset, s.key) for s in played] + [(7, left_out.onset, left_out.key)])
+    r = kinematic.Rehearsal(np.array([1.0]), table, np.zeros((1, len(table))))
+    strokes = r.fingered(played, targets)
+    assert len(strokes) == len(labelled) and strokes == sorted(strokes, key=lambda s: (s.onset, s.key))
+    (added,) = [s for s in strokes if (s.onset, s.key) == (left_out.onset, left_out.key)]
+    assert added == kinematic.Stroke(7, left_out.key, left_out.onset, left_out.release, left_out.velocity)
+    with pytest.raises(ValueError, match="other strokes"):
+        r.fingered(played)  # without the score, the added note is not one of the fingering's
+    foreign = np.vstack([table, [[1, left_out.onset + 1, left_out.key]]])  # no note starts there
+    with pytest.raises(ValueError, match="other strokes"):
+        kinematic.Rehearsal(np.array([1.0]), foreign, np.zeros((1, len(foreign)))).fingered(played, targets)
+
+
+def test_the_search_tries_a_note_on_its_hand_and_on_the_fingers_within_reach():
+    env = CantabileEnv(songs.load("twinkle"), TaskConfig(intensity=1.0), seed=0)
+    env.reset(seed=0)
+    pianist = kinematic.KinematicPianist(env)
+    for s in pianist.strokes:
+        black = pianist.key_is_black[s.key]
+        tried = rehearsal.candidate_fingers(pianist, s.onset, s.key, s.finger)
+        hand = range(5 * (s.finger // 5), 5 * (s.finger // 5) + 5)
+        assert set(hand) - {s.finger} - ({hand[0]} if black else set()) <= set(tried)
+        assert s.finger not in tried and not any(f % 5 == 0 and black for f in tried)
+        for f in set(tried) - set(hand):  # the other hand's: within reach at the onset
+            place = pianist.press_offsets[f, 1] + pianist.hand_shift(f, s.onset)
+            assert abs(pianist.key_points[s.key, 1] - place) <= rehearsal.SEARCH_REACH
+        # a note the fingering left out is tried only on fingers within reach, of either hand
+        assert set(rehearsal.candidate_fingers(pianist, s.onset, s.key, None)) <= set(tried) | {s.finger}
+    assert any(set(rehearsal.candidate_fingers(pianist, s.onset, s.key, None)) for s in pianist.strokes)
+
+
 def test_settings_refuse_what_cannot_be_rehearsed():
     with pytest.raises(ValueError, match="increasing"):
         rehearsal.Settings(intensities=(1.0, 0.5))
@@ -201,7 +238,7 @@ def test_a_search_for_fingers_keeps_what_sounds_more_and_the_rehearsal_replays_i
     assert moved == {(c["onset"], c["key"]) for c in changed}
     for c in changed:
         assert labelled[(c["onset"], c["key"])] == c["from"] and fingers[(c["onset"], c["key"])] == c["to"]
-        assert c["to"] // 5 == c["from"] // 5  # the same hand
+        assert c["to"] != c["from"]  # which fingers it tries: test_the_search_tries_a_note_on_its_hand_...
     # The one performance at c = 1 is uncorrected, on the fingers the search kept: its score.
     (performance,) = result.history
     assert performance["note_f1"] + performance["onset_f1"] == pytest.approx(search["score_after"], abs=1e-4)

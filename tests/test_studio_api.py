@@ -384,7 +384,7 @@ def test_video_export_input_is_checked(client):
 
 
 def test_the_live_performance_shows_every_strike_the_rollout_records():
-    # The kinematic pianist (plan 7) plays the nocturne at c = 1.5 striking a key twice
+    # The kinematic pianist (plans 7 and 8) plays the nocturne at c = 1.5 striking a key twice
     # within a control step four times (bounces, e.g. key 58 at step 343): the studio's roll
     # lists both strikes, as the performance (and so the MIDI export) does.
     song = songs.load("nocturne")

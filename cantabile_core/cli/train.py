@@ -124,7 +124,8 @@ def cmd_rehearse(args) -> int:
 
     def moved(change):
         if not args.quiet:
-            print(f"fingers: key {change['key']} at step {change['onset']} from finger {change['from']} to "
+            was = "left out by the fingering" if change["from"] is None else f"from finger {change['from']}"
+            print(f"fingers: key {change['key']} at step {change['onset']} {was} to finger "
                   f"{change['to']}: Note F1 + Onset F1 {change['score']:.3f} ({change['performances']} performances)", flush=True)
 
     result = rehearsal.rehearse(song, settings, fingering=args.fingering, on_performance=show, on_fingers=moved)
