@@ -16,13 +16,15 @@ down, by where in the note (never down, late, an early release, let go in betwee
 frames a key was down that no note asks for. Then every sounded onset that matches no written one, by cause: a re-strike of a key
 while it is held (split into keys that crept back over the threshold, sensed at velocity
 5 or less, and keys struck again), a key struck by a finger that is striking or holding
-its own (a neighbour hit), or by a finger at rest. Last, the steps in which the two forearms are
+its own (a neighbour hit), or by a finger at rest. Then how loud the strokes sounded in their step
+are against their written velocity, white keys and black keys apart (the strike calibration
+probes white keys). Last, the steps in which the two forearms are
 in contact (MuJoCo contact distance below zero), which stops a hand short of its place,
 and how often a stroke sounds with its key within 1.5 cm across the keys of its finger's
 planned place on the hand and beyond it (the reach the planned fingering assumes).
 
     python scripts/diagnose_kinematic.py [--songs twinkle nocturne clair_de_lune] [--fingering auto|labels|ot] [--plan N]
-    python scripts/diagnose_kinematic.py --songs nocturne --checkpoint checkpoints/nocturne/kinematic_rehearsed
+    python scripts/diagnose_kinematic.py --songs nocturne --checkpoint checkpoints/nocturne/kinematic_rehearsed [--intensity 1.5]
 """
 
 import argparse
@@ -47,15 +49,15 @@ FRAME_CAUSES = ("a note never down", "before it went down (late)", "after it cam
 
 
 def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] = None,
-             checkpoint: Optional[Path] = None) -> Dict[str, object]:
-    """One rollout of the kinematic pianist on `plan`, or of the rehearsal in `checkpoint`."""
+             checkpoint: Optional[Path] = None, intensity: float = 1.0) -> Dict[str, object]:
+    """One rollout at `intensity` of the kinematic pianist on `plan`, or of the rehearsal in `checkpoint`."""
     if checkpoint is not None:
-        env, pianist = rollout.build_policy(checkpoint, songs.load(name))
+        env, pianist = rollout.build_policy(checkpoint, songs.load(name), intensity)
         if not isinstance(pianist, kinematic.KinematicPianist):
             raise SystemExit(f"{checkpoint} is not a rehearsal of the kinematic pianist: only those are diagnosed")
         env.reset()
     else:
-        env, _ = rollout.build_policy("zero", songs.load(name))
+        env, _ = rollout.build_policy("zero", songs.load(name), intensity)
         env.reset()
         pianist = kinematic.KinematicPianist(env, fingering=fingering, plan=plan)
     model = env.physics.model
@@ -79,6 +81,11 @@ def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] 
     for step, key, _ in sounded:
         by_key[key].append(step)
 
+    loudness = {False: [], True: []}  # black? -> (realised, written) of the strokes sounded in their step
+    in_step = {(step, key): velocity for step, key, velocity in sounded}
+    for stroke in pianist.strokes:
+        if (stroke.onset, stroke.key) in in_step:
+            loudness[bool(pianist.key_is_black[stroke.key])].append((in_step[stroke.onset, stroke.key], stroke.velocity))
     notes = collections.Counter()
     matched = set()
     reach = collections.Counter()  # (within REACH of the finger's place?, sounded within 2 steps?)
@@ -126,7 +133,7 @@ def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] 
         busy = any(s.finger == finger and s.onset - 3 <= step <= s.release for s in pianist.strokes)
         extra["neighbour of a striking or holding finger" if busy else "a resting finger"] += 1
     return {"song": name, "fingering": pianist.fingering_mode, "metrics": metrics, "notes": notes,
-            "extra": extra, "frames": lost_frames(pianist.strokes, env.task.targets.active, result.key_states),
+            "extra": extra, "loudness": loudness, "intensity": intensity, "frames": lost_frames(pianist.strokes, env.task.targets.active, result.key_states),
             "contact_steps": int(np.sum(contact)), "steps": len(contact),
             "strokes": len(pianist.strokes), "reach": reach, "written": len(kinematic.note_runs(env.task.targets.active))}
 
@@ -166,6 +173,13 @@ def report(d: Dict[str, object]) -> str:
     lines.append(f"frames (steps x keys) written {frames['written']}, down {frames['down']}; lost:")
     for cause in FRAME_CAUSES:
         lines.append(f"  {cause:62s} {frames[cause]}")
+    parts = []
+    for black, name in ((False, "white"), (True, "black")):
+        pairs = np.array(d["loudness"][black]).reshape(-1, 2)
+        parts.append(f"{name} keys {pairs[:, 0].mean() / pairs[:, 1].mean():.3f} ({len(pairs)} strokes)" if len(pairs)
+                     else f"{name} keys none")
+    lines.append(f"mean realised over written velocity of the strokes sounded in their step, at c = {d['intensity']:g}: "
+                 + ", ".join(parts))
     lines.append(f"forearms in contact in {d['contact_steps']} of {d['steps']} steps")
     lines.append(reach_line(d["reach"]))
     return "\n".join(lines)
@@ -187,6 +201,7 @@ def main(argv=None) -> int:
     parser.add_argument("--fingering", default="auto", choices=("auto", "labels", "ot"))
     parser.add_argument("--plan", type=int, default=kinematic.PLAN.version, choices=sorted(kinematic.PLANS),
                         help="the controller plan to diagnose (default: the current one)")
+    parser.add_argument("--intensity", type=float, default=1.0, help="the intensity command c it plays at (default 1)")
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help="diagnose this rehearsal (checkpoints/SONG/kinematic_rehearsed) instead; one song only")
     args = parser.parse_args(argv)
@@ -194,7 +209,7 @@ def main(argv=None) -> int:
         parser.error("--checkpoint diagnoses one song: give --songs with the rehearsal's song")
     total = collections.Counter()
     for name in args.songs:
-        d = diagnose(name, args.fingering, kinematic.PLANS[args.plan], args.checkpoint)
+        d = diagnose(name, args.fingering, kinematic.PLANS[args.plan], args.checkpoint, args.intensity)
         total += d["reach"]
         print(report(d), flush=True)
     if len(args.songs) > 1:
