@@ -242,6 +242,9 @@ def test_the_failure_breakdown_accounts_for_every_note():
     assert d["notes"][("on time", "")] == d["metrics"]["matched_onsets"]
     assert sum(d["extra"].values()) <= d["metrics"]["executed_onsets"] - d["metrics"]["matched_onsets"]
     assert "written notes 34" in diagnose_kinematic.report(d)
+    # loudness per key colour over the strokes sounded in their step (twinkle has no black keys)
+    assert len(d["loudness"][False]) == d["metrics"]["matched_onsets"] and not d["loudness"][True]
+    assert "black keys none" in diagnose_kinematic.report(d)
     frames = d["frames"]  # every written frame is down or lost to one cause
     assert frames["down"] + sum(frames[c] for c in diagnose_kinematic.FRAME_CAUSES[:4]) == frames["written"] == 295
 
