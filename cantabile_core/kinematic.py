@@ -198,7 +198,7 @@ PLANS[7] = dataclasses.replace(PLANS[6], version=7, hold_to_release=2, hold_dept
 # finger servos held black keys below the pressed threshold (a left index's key 47 in Clair
 # de Lune sank back to 70-94% of its travel). At c = 1, Note F1 / Onset F1, refingered
 # nocturne 0.693 / 0.525 -> 0.719 / 0.544, Clair de Lune 0.648 / 0.609 -> 0.696 / 0.671
-# (twinkle has no black keys). It plays on plan 7's strike calibration: the probe strikes
+# (twinkle has no black keys); 2.5, 3.5 and 4 cm sounded fewer onsets on time (README). It plays on plan 7's strike calibration: the probe strikes
 # white keys only (measured again on plan 8, the file came out byte-identical).
 PLANS[8] = dataclasses.replace(PLANS[7], version=8, black_press_x=0.03)
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
