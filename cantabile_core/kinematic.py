@@ -198,8 +198,9 @@ PLANS[7] = dataclasses.replace(PLANS[6], version=7, hold_to_release=2, hold_dept
 # finger servos held black keys below the pressed threshold (a left index's key 47 in Clair
 # de Lune sank back to 70-94% of its travel). At c = 1, Note F1 / Onset F1, refingered
 # nocturne 0.693 / 0.525 -> 0.719 / 0.544, Clair de Lune 0.648 / 0.609 -> 0.696 / 0.671
-# (twinkle has no black keys); 2.5, 3.5 and 4 cm sounded fewer onsets on time (README). It plays on plan 7's strike calibration: the probe strikes
-# white keys only (measured again on plan 8, the file came out byte-identical).
+# (twinkle has no black keys); 2.5, 3.5 and 4 cm sounded fewer onsets on time (README).
+# It plays on plan 7's strike calibration: the probe strikes white keys only (measured
+# again on plan 8, the file came out byte-identical).
 PLANS[8] = dataclasses.replace(PLANS[7], version=8, black_press_x=0.03)
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
@@ -274,9 +275,9 @@ class Rehearsal:
         rehearsed = set(self._finger)
         missing, foreign = mine - rehearsed, rehearsed - mine - set(written)
         if missing or foreign:
-            raise ValueError(f"it was rehearsed on other strokes ({len(rehearsed)} strokes, "
-                             f"{len(foreign)} of them not in this score's {len(mine)}, {len(missing)} of "
-                             "those not rehearsed: another score or fingering)")
+            raise ValueError(f"it was rehearsed on other strokes ({len(rehearsed)} strokes, {len(foreign)} of them "
+                             f"not in this score, and {len(missing)} of the {len(mine)} this fingering plays "
+                             "not rehearsed: another score or fingering)")
 
     def fingered(self, strokes: Sequence["Stroke"], targets=None) -> List["Stroke"]:
         """`strokes` played with the fingers it was rehearsed with (`check`ed first), and the
@@ -864,6 +865,11 @@ class KinematicPianist:
         plan = self.forearm_plan[hand]
         tx = plan[min(t, len(plan) - 1), 0]
         return (tx - self.rest_tx[hand]) * self.tx_sign[hand]
+
+    def finger_place(self, finger: int, t: int) -> float:
+        """Where the finger is planned to press at step t, across the keys (world y, m): its
+        press offset on the hand plus the hand's planned shift (`hand_shift`)."""
+        return float(self.press_offsets[finger, 1] + self.hand_shift(finger, t))
 
     def _out_of_reach(self, stroke: Stroke, t: int) -> bool:
         """Whether the hand has left (or not yet reached) the place it plays `stroke` from."""

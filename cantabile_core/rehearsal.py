@@ -174,8 +174,7 @@ def candidate_fingers(pianist: kinematic.KinematicPianist, onset: int, key: int,
     (None: a note the fingering left out): every other finger of its hand, and each finger
     of either hand whose place (on the hand, where `pianist` plans the hand at the onset)
     lies within `reach` across the keys of the key; never a thumb on a black key."""
-    near = {f for f in range(10)
-            if abs(pianist.key_points[key, 1] - pianist.press_offsets[f, 1] - pianist.hand_shift(f, onset)) <= reach}
+    near = {f for f in range(10) if abs(pianist.key_points[key, 1] - pianist.finger_place(f, onset)) <= reach}
     own = set() if finger is None else set(range(5 * (finger // 5), 5 * (finger // 5) + 5))
     return [f for f in sorted(own | near) if f != finger and not (f % 5 == 0 and pianist.key_is_black[key])]
 

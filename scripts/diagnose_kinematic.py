@@ -51,15 +51,12 @@ FRAME_CAUSES = ("a note never down", "before it went down (late)", "after it cam
 def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] = None,
              checkpoint: Optional[Path] = None, intensity: float = 1.0) -> Dict[str, object]:
     """One rollout at `intensity` of the kinematic pianist on `plan`, or of the rehearsal in `checkpoint`."""
-    if checkpoint is not None:
-        env, pianist = rollout.build_policy(checkpoint, songs.load(name), intensity)
-        if not isinstance(pianist, kinematic.KinematicPianist):
-            raise SystemExit(f"{checkpoint} is not a rehearsal of the kinematic pianist: only those are diagnosed")
-        env.reset()
-    else:
-        env, _ = rollout.build_policy("zero", songs.load(name), intensity)
-        env.reset()
+    env, pianist = rollout.build_policy("zero" if checkpoint is None else checkpoint, songs.load(name), intensity)
+    env.reset()
+    if checkpoint is None:
         pianist = kinematic.KinematicPianist(env, fingering=fingering, plan=plan)
+    elif not isinstance(pianist, kinematic.KinematicPianist):
+        raise SystemExit(f"{checkpoint} is not a rehearsal of the kinematic pianist: only those are diagnosed")
     model = env.physics.model
     forearms = {model.body("rh_shadow_hand/rh_forearm").id, model.body("lh_shadow_hand/lh_forearm").id}
     tips, slides, contact = [], [], []
@@ -103,7 +100,7 @@ def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] 
         if offset is not None and abs(offset) <= 2:
             matched.add((stroke.onset + offset, stroke.key))
         if not (stroke.finger % 5 == 0 and pianist.key_is_black[stroke.key]):
-            place = pianist.press_offsets[stroke.finger, 1] + pianist.hand_shift(stroke.finger, stroke.onset)
+            place = pianist.finger_place(stroke.finger, stroke.onset)
             within = abs(pianist.key_points[stroke.key, 1] - place) <= REACH
             reach[(within, offset is not None and abs(offset) <= 2)] += 1
         if outcome == "on time":
@@ -133,7 +130,8 @@ def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] 
         busy = any(s.finger == finger and s.onset - 3 <= step <= s.release for s in pianist.strokes)
         extra["neighbour of a striking or holding finger" if busy else "a resting finger"] += 1
     return {"song": name, "fingering": pianist.fingering_mode, "metrics": metrics, "notes": notes,
-            "extra": extra, "loudness": loudness, "intensity": intensity, "frames": lost_frames(pianist.strokes, env.task.targets.active, result.key_states),
+            "extra": extra, "loudness": loudness, "intensity": intensity,
+            "frames": lost_frames(pianist.strokes, env.task.targets.active, result.key_states),
             "contact_steps": int(np.sum(contact)), "steps": len(contact),
             "strokes": len(pianist.strokes), "reach": reach, "written": len(kinematic.note_runs(env.task.targets.active))}
 
