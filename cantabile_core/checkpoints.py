@@ -74,11 +74,15 @@ def kinematic_base(env, base: Optional[dict] = None):
 # A rehearsal (`rehearsal.py`) is a checkpoint too: the kinematic pianist on the plan its
 # config records, with the velocity corrections its tensors hold.
 REHEARSAL_TENSORS = ("rehearsal.intensities", "rehearsal.strokes", "rehearsal.offsets")
+REHEARSAL_LEADS = "rehearsal.leads"  # when each strike starts; absent from rehearsals made before it (all 0)
 
 
 def rehearsal_tensors(rehearsal: "kinematic.Rehearsal") -> Dict[str, torch.Tensor]:
     arrays = (rehearsal.intensities, rehearsal.strokes, rehearsal.offsets)
-    return {name: torch.as_tensor(np.asarray(a)) for name, a in zip(REHEARSAL_TENSORS, arrays)}
+    tensors = {name: torch.as_tensor(np.asarray(a)) for name, a in zip(REHEARSAL_TENSORS, arrays)}
+    if rehearsal.leads is not None:
+        tensors[REHEARSAL_LEADS] = torch.as_tensor(np.asarray(rehearsal.leads, dtype=np.int64))
+    return tensors
 
 
 def rehearsed_fingering(config: dict) -> str:
@@ -103,6 +107,13 @@ def notes_added(config: dict) -> int:
     return sum(change.get("from") is None for change in _search_changes(config))
 
 
+def strikes_retimed(config: dict) -> int:
+    """How many strikes a rehearsal starts off their written step (`kinematic.Rehearsal.leads`),
+    at its rehearsed intensity nearest 1 (0 for one that moved none, or was made before)."""
+    retimed = (config.get("rehearsal") or {}).get("retimed") or {}
+    return int(retimed[min(retimed, key=lambda c: abs(float(c) - 1.0))]) if retimed else 0
+
+
 def rehearsed_pianist(env, config: dict, tensors: Dict[str, torch.Tensor]):
     """The kinematic pianist a rehearsal checkpoint describes, for `env`."""
     return _rehearsed(env, config["rehearsal"]["base"], rehearsed_fingering(config), tensors)
@@ -117,7 +128,8 @@ def _rehearsed(env, base: dict, fingering: str, tensors: Dict[str, torch.Tensor]
     plan = kinematic_plan(base, "rehearse the song again (cantabile rehearse)")
     env.reset()
     try:
-        rehearsal = kinematic.Rehearsal(*(tensors[name].numpy() for name in REHEARSAL_TENSORS))
+        leads = tensors[REHEARSAL_LEADS].numpy() if REHEARSAL_LEADS in tensors else None
+        rehearsal = kinematic.Rehearsal(*(tensors[name].numpy() for name in REHEARSAL_TENSORS), leads=leads)
         return kinematic.KinematicPianist(env, plan=plan, rehearsal=rehearsal, fingering=fingering)
     except ValueError as error:
         raise CheckpointError(f"this rehearsal cannot play {env.song.name!r}: {error}; rehearse it again "
@@ -145,7 +157,7 @@ def rehearsed_base_config(ckpt: "Checkpoint") -> dict:
 
 def rehearsal_of(tensors: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
     """A rehearsal's corrections among a checkpoint's tensors."""
-    return {name: tensors[name] for name in REHEARSAL_TENSORS if name in tensors}
+    return {name: tensors[name] for name in (*REHEARSAL_TENSORS, REHEARSAL_LEADS) if name in tensors}
 
 
 def pianist_base(env, base: dict, tensors: Optional[Dict[str, torch.Tensor]] = None):

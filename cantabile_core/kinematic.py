@@ -230,6 +230,14 @@ class Strike:
     height: float
     drive: float
     depth: Optional[float] = None  # m below the key top it is aimed; None: the plan's strike_depth
+    # The step its strike is driven in: the written onset, or as many steps before it (or
+    # after) as rehearsal taught (`Rehearsal.leads`), never before the finger lets go of its
+    # previous key.
+    start: Optional[int] = None
+
+    def __post_init__(self):
+        if self.start is None:
+            object.__setattr__(self, "start", self.stroke.onset)
 
 
 @dataclass(frozen=True, eq=False)
@@ -246,17 +254,26 @@ class Rehearsal:
     Its strokes also say which finger plays each note: a rehearsal may have moved a note
     the pianist did not sound in time to another finger, and given a finger to a note the
     fingering left out (`rehearsal.search_fingers`); the pianist plays these notes with
-    these fingers."""
+    these fingers.
+
+    And when to strike each (`leads`): a strike that sounded a step or two after its
+    written step is started that much earlier (one before it, later). The sensed onset is
+    the step the key crosses its threshold, and a soft strike, or one whose finger arrives
+    late, takes longer than a control step to get there. A lead is a whole number of
+    steps, so between intensities the nearest rehearsed one's is used."""
 
     intensities: np.ndarray  # (k,) increasing
     strokes: np.ndarray  # (n, 3) int: finger, onset, key of each stroke rehearsed
     offsets: np.ndarray  # (k, n): aim - g_cmd, in MIDI velocity
+    leads: Optional[np.ndarray] = None  # (k, n) int: steps before the written onset its strike starts; None: all 0
 
     def __post_init__(self):
         k, n = len(self.intensities), len(self.strokes)
         if self.offsets.shape != (k, n) or (k > 1 and np.any(np.diff(self.intensities) <= 0)):
             raise ValueError(f"a rehearsal needs increasing intensities and offsets of shape ({k}, {n}); "
                              f"got intensities {list(self.intensities)} and offsets {self.offsets.shape}")
+        if self.leads is not None and np.shape(self.leads) != (k, n):
+            raise ValueError(f"a rehearsal's leads must have the offsets' shape ({k}, {n}); got {np.shape(self.leads)}")
         object.__setattr__(self, "_index", {tuple(int(x) for x in row): i for i, row in enumerate(self.strokes)})
         object.__setattr__(self, "_finger", {(onset, key): finger for finger, onset, key in self._index})
 
@@ -265,6 +282,14 @@ class Rehearsal:
         if i is None:
             return 0.0
         return float(np.interp(intensity, self.intensities, self.offsets[:, i]))
+
+    def lead(self, stroke: "Stroke", intensity: float) -> int:
+        """Steps before its written onset that the stroke's strike starts, at the rehearsed
+        intensity nearest `intensity` (negative: after it)."""
+        i = self._index.get((stroke.finger, stroke.onset, stroke.key))
+        if i is None or self.leads is None:
+            return 0
+        return int(self.leads[int(np.argmin(np.abs(self.intensities - intensity))), i])
 
     def check(self, strokes: Sequence["Stroke"], written: Iterable[Tuple[int, int]] = ()) -> None:
         """A ValueError unless it was rehearsed on these notes (onset, key: the same score,
@@ -889,8 +914,8 @@ class KinematicPianist:
 
     def next_strike(self, finger: int, t: int, intensity: float) -> Optional["Strike"]:
         """The finger's stroke sounding or due at step t (not yet released), with the
-        strike chosen for it at intensity c (aimed off g_cmd by what rehearsal taught,
-        if it rehearsed); None when the finger has nothing left."""
+        strike chosen for it at intensity c (aimed off g_cmd, and started off its written
+        step, by what rehearsal taught, if it rehearsed); None when the finger has nothing left."""
         strokes = self._by_finger[finger]
         i = bisect.bisect_right(self._lift_steps[finger], t)  # the first stroke not yet lifted off
         if i == len(strokes):
@@ -899,7 +924,11 @@ class KinematicPianist:
         if key not in self._strikes:
             g = int(command_velocity([strokes[i].velocity], intensity)[0])
             aim = g if self.rehearsal is None else float(np.clip(g + self.rehearsal.offset(strokes[i], intensity), 1, 127))
-            self._strikes[key] = Strike(strokes[i], g, *self.calibration.strike_for(finger, aim))
+            lead = 0 if self.rehearsal is None else self.rehearsal.lead(strokes[i], intensity)
+            start = strokes[i].onset - lead
+            if lead:  # not before the finger lets go of its previous key, nor after the note
+                start = min(max(start, self._lift_steps[finger][i - 1] if i else 0), strokes[i].release - 1)
+            self._strikes[key] = Strike(strokes[i], g, *self.calibration.strike_for(finger, aim), start=start)
         return self._strikes[key]
 
     def _finger_target(self, finger: int, t: int, intensity: float, tip: Optional[np.ndarray] = None):
@@ -913,16 +942,17 @@ class KinematicPianist:
     def _finger_goal(self, finger: int, t: int, intensity: float, tip: Optional[np.ndarray] = None):
         current, upcoming, height, drive, depth = None, None, self.plan.hover_height, np.nan, self.plan.strike_depth
         strike = self.next_strike(finger, t, intensity)
+        start = None  # the step its strike is driven in (the written onset unless rehearsed)
         if strike is not None:
-            height, drive = strike.height, strike.drive
+            height, drive, start = strike.height, strike.drive, strike.start
             depth = self.plan.strike_depth if strike.depth is None else strike.depth
-            if strike.stroke.onset <= t:
+            if start <= t:
                 current = strike.stroke
             else:
                 upcoming = strike.stroke
-        if current is not None and t > current.onset and self._out_of_reach(current, t):
+        if current is not None and t > max(current.onset, start) and self._out_of_reach(current, t):
             current = None  # the hand has moved on to its next chord: let the key go
-        if current is not None and t == current.onset and tip is not None:
+        if current is not None and t == start and tip is not None:
             if abs(tip[1] - self.key_points[current.key, 1]) > self.plan.strike_align:
                 self._held_back.add((finger, current.onset))
         if current is not None and (finger, current.onset) in self._held_back:
@@ -936,13 +966,13 @@ class KinematicPianist:
                 point[2] += max(height, self.plan.hover_height)
                 return point, "hover", np.nan
         if current is not None:
-            struck = self._struck_late.get((finger, current.onset), current.onset)
+            struck = self._struck_late.get((finger, current.onset), start)
             point = self.press_point(finger, current.key)
             point[2] -= depth if t <= struck else self.plan.hold_depth
             return point, "press", drive if t <= struck else np.nan
-        if upcoming is not None and upcoming.onset - t <= self.plan.near_steps and not self._out_of_reach(upcoming, t):
+        if upcoming is not None and start - t <= self.plan.near_steps and not self._out_of_reach(upcoming, t):
             point = self.press_point(finger, upcoming.key)
-            point[2] += height if upcoming.onset - t <= self.plan.settle_steps else max(height, self.plan.hover_height)
+            point[2] += height if start - t <= self.plan.settle_steps else max(height, self.plan.hover_height)
             return point, "hover", np.nan
         point = self.rest_tips[finger].copy()
         point[1] += self.hand_shift(finger, t)

@@ -19,7 +19,16 @@ within tau = 8, and correcting it would only change the context of the strikes a
 so the performance keeps wandering (at tolerance 2, nocturne's strikes within 8 went 22,
 31, 32, 32, 35, 38, 29, ...; at 6, from the seventh performance on, they stay at 38-41).
 A stroke that was sounding on time and is lost after its own correction goes back to the
-last aim at which it sounded, and its gain halves (a different strike can land late). The corrections of
+last aim at which it sounded, and its gain halves (a different strike can land late).
+
+The same performances correct when each strike starts. A stroke whose key sounded d steps
+from its written step (|d| <= 2, `stroke_timing`) starts its strike d steps sooner in the
+next (`kinematic.Rehearsal.leads`, within `Settings.max_lead`): the sensed onset is the step the
+key crosses its threshold, and a soft strike, or one whose finger is still arriving, takes
+more than one 50 ms step to get there. A stroke silent at its new lead goes back to the
+last lead at which it sounded near its step and keeps it. On nocturne at c = 1, with the
+shipped rehearsal's fingers, the performance kept of 15 scores Note F1 / Onset F1 /
+Velocity F1 0.740 / 0.604 / 0.486 with the leads and 0.735 / 0.557 / 0.466 without. The corrections of
 the performance that scored best (Note F1 + Onset F1 + Velocity F1, the uncorrected one
 included, so rehearsal never keeps a worse performance than it started from) are kept.
 
@@ -66,6 +75,9 @@ from cantabile_core.targets import check_intensity, command_velocity
 
 METHOD = checkpoints.REHEARSED_BASE  # a rehearsal checkpoint's method, and a residual's base on it
 DEFAULT_INTENSITIES = (0.5, 0.75, 1.0, 1.25, 1.5)
+# steps: a stroke whose key sounded this near its written step, but not in it, is early or
+# late (`stroke_timing`), and rehearsal moves its strike by that much.
+TIMING_WINDOW = 2
 
 
 @dataclass(frozen=True)
@@ -74,12 +86,17 @@ class Settings:
     c = 1, the performance kept of 15 has 82-88% of its on-time strikes within 8 of g_cmd
     on the three songs, `checkpoints/<song>/kinematic_rehearsed/metrics.jsonl`)."""
 
-    iterations: int = 15  # performances per intensity, the uncorrected first one included
+    iterations: int = 25  # performances per intensity, the uncorrected first one included
     gain: float = 0.5  # of the error heard, per performance
     limit: float = 40.0  # largest correction, MIDI velocity
     tolerance: float = 6.0  # errors this small are left alone (within tau = 8, so they stop moving)
     intensities: Sequence[float] = DEFAULT_INTENSITIES
     finger_passes: int = 1  # passes of the search for fingers (`search_fingers`) before the velocities; 0: none
+    # Performances per intensity that correct the velocities alone; the rest start again from
+    # the best so far and also move each strike heard a step or two early or late, by up to
+    # `max_lead` steps (`kinematic.Rehearsal.leads`; 0: the velocities alone go on being corrected).
+    retime_after: int = 15
+    max_lead: int = 2
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -88,6 +105,10 @@ class Settings:
             raise ValueError(f"gain must be in (0, 1], got {self.gain}")
         if self.finger_passes < 0:
             raise ValueError(f"finger_passes must be at least 0, got {self.finger_passes}")
+        if self.retime_after < 1:
+            raise ValueError(f"retime_after must be at least 1, got {self.retime_after}")
+        if not 0 <= self.max_lead <= TIMING_WINDOW:
+            raise ValueError(f"max_lead must be from 0 to {TIMING_WINDOW} steps, got {self.max_lead}")
         if not 0 <= self.tolerance < self.limit:
             raise ValueError(f"tolerance must be at least 0 and below the limit {self.limit:g}, got {self.tolerance:g}")
         if not self.intensities or list(self.intensities) != sorted(set(self.intensities)):
@@ -120,6 +141,22 @@ def stroke_errors(pianist: kinematic.KinematicPianist, env: CantabileEnv, intens
         g = int(command_velocity([s.velocity], intensity)[0])
         errors[(s.finger, s.onset, s.key)] = None if v is None else float(v - g)
     return errors
+
+
+def stroke_timing(pianist: kinematic.KinematicPianist, env: CantabileEnv) -> Dict[tuple, Optional[int]]:
+    """Per stroke (finger, onset, key): the step its key sounded minus its written onset,
+    for the sounding nearest that onset within `TIMING_WINDOW` steps (0: on time), else
+    None. A sounding in the written step of another note of the key is that note's."""
+    by_key: Dict[int, List[int]] = {}
+    for step, key, _, _ in env.task.performance.onsets:
+        by_key.setdefault(key, []).append(step)
+    written = {(s.onset, s.key) for s in pianist.strokes}
+    timing = {}
+    for s in pianist.strokes:
+        near = [step - s.onset for step in by_key.get(s.key, ()) if abs(step - s.onset) <= TIMING_WINDOW
+                and (step == s.onset or (step, s.key) not in written)]
+        timing[(s.finger, s.onset, s.key)] = min(near, key=lambda d: (abs(d), d)) if near else None
+    return timing
 
 
 def score(metrics: dict) -> float:
@@ -257,67 +294,120 @@ def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan,
     return table, record, steps
 
 
+def fingers_of(directory: Path, song, plan: Optional[kinematic.Plan] = None) -> Tuple[str, np.ndarray, Optional[dict]]:
+    """The fingering, strokes (n, 3: finger, onset, key) and search record of the rehearsal
+    checkpoint in `directory`, for rehearsing `song` again on `plan` (the current one when
+    None) with the fingers it found: a ValueError unless it is a rehearsal of this song on
+    this plan (a search's fingers are what sounded on its plan)."""
+    plan = plan or kinematic.PLAN
+    try:
+        ckpt = checkpoints.load_checkpoint(Path(directory))
+    except (OSError, checkpoints.CheckpointError) as error:
+        raise ValueError(f"cannot take fingers from {directory}: {error}") from None
+    config = ckpt.config
+    if not checkpoints.is_rehearsal(config):
+        raise ValueError(f"cannot take fingers from {directory}: it is a {config.get('method')} checkpoint, not a rehearsal")
+    if config["song"] != song.name:
+        raise ValueError(f"cannot take fingers from {directory}: it rehearsed {config['song']!r}, not {song.name!r}")
+    base = config["rehearsal"]["base"]
+    if base.get("kinematic") != kinematic.fingerprint(plan):
+        raise ValueError(f"cannot take fingers from {directory}: it rehearsed on plan {base.get('plan')} "
+                         f"(or another calibration), not plan {plan.version}")
+    strokes = ckpt.tensors["rehearsal.strokes"].numpy().astype(np.int64).reshape(-1, 3)
+    fingers = config["rehearsal"].get("fingers")
+    source = {"path": str(directory), "created": config.get("created"), "steps": config["steps"]}
+    return checkpoints.rehearsed_fingering(config), strokes, {**(fingers or {}), "from": source}
+
+
 def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", plan: Optional[kinematic.Plan] = None,
              on_performance: Optional[Callable[[dict], None]] = None,
-             on_fingers: Optional[Callable[[dict], None]] = None) -> Result:
+             on_fingers: Optional[Callable[[dict], None]] = None, fingers_from: Optional[Path] = None) -> Result:
     """Rehearses `song` at each of the settings' intensities, with the fingering that
     plays it best uncorrected (`choose_fingering`) when `fingering` is auto, its fingers
     first searched for at the rehearsed intensity nearest 1 (`search_fingers`, unless the
-    settings ask for no pass); `on_performance(row)` sees each performance's scores as it
-    is played, `on_fingers(change)` each change of finger the search keeps."""
+    settings ask for no pass), or with the fingers of the earlier rehearsal in
+    `fingers_from` (`fingers_of`: no choice, no search); `on_performance(row)` sees each
+    performance's scores as it is played, `on_fingers(change)` each change of finger the
+    search keeps."""
     plan = plan or kinematic.PLAN
     result = Result(rehearsal=None, plan=plan, settings=settings)
-    result.fingerings, result.env_steps = choose_fingering(song, settings, plan, fingering)
-    result.fingering = max(result.fingerings, key=lambda f: result.fingerings[f] or 0.0)
+    if fingers_from is not None:
+        result.fingering, strokes, result.fingers = fingers_of(fingers_from, song, plan)
+        result.fingerings = {result.fingering: None}
+    else:
+        result.fingerings, result.env_steps = choose_fingering(song, settings, plan, fingering)
+        result.fingering = max(result.fingerings, key=lambda f: result.fingerings[f] or 0.0)
     envs = _envs(song, settings.intensities, result.fingering)
     first = envs[settings.intensities[0]]
     result.env_spec = checkpoints.env_spec(first)
-    strokes = np.array([(s.finger, s.onset, s.key) for s in kinematic.KinematicPianist(first, plan=plan, fingering=result.fingering).strokes],
-                       dtype=np.int64).reshape(-1, 3)
-    if settings.finger_passes:
+    if fingers_from is None:
+        strokes = np.array([(s.finger, s.onset, s.key) for s in
+                            kinematic.KinematicPianist(first, plan=plan, fingering=result.fingering).strokes],
+                           dtype=np.int64).reshape(-1, 3)
+    if settings.finger_passes and fingers_from is None:
         nearest = min(settings.intensities, key=lambda c: abs(c - 1.0))
         strokes, result.fingers, steps = search_fingers(envs[nearest], strokes, plan, result.fingering,
                                                          settings.finger_passes, on_fingers)
         result.env_steps += steps
-    offsets = []
+    offsets, leads = [], []
+    retimes = settings.max_lead > 0 and settings.iterations > settings.retime_after
     for c in settings.intensities:
         env = envs[c]
         pianist = kinematic.KinematicPianist(env, plan=plan, fingering=result.fingering, rehearsal=_uncorrected(c, strokes))
         keys = [tuple(int(x) for x in row) for row in strokes]
         aim = {k: 0.0 for k in keys}
+        lead = {k: 0 for k in keys}
         gain = {k: settings.gain for k in keys}
-        last_on_time: Dict[tuple, float] = {}
+        last_on_time: Dict[tuple, Tuple[float, int]] = {}  # the (aim, lead) it last sounded in its step at
+        last_near: Dict[tuple, int] = {}  # the lead it last sounded at within the timing window
+        settled = set()  # strokes lost when their lead moved: it moves no more
         best = None
         for iteration in range(settings.iterations):
-            pianist.rehearsal = kinematic.Rehearsal(np.array([c]), strokes, np.array([[aim[k] for k in keys]]))
+            retiming = iteration >= settings.retime_after and settings.max_lead > 0
+            if iteration == settings.retime_after:  # the strike times, from the best velocities so far
+                aim, lead = dict(best[1]), dict(best[2])
+            pianist.rehearsal = kinematic.Rehearsal(np.array([c]), strokes, np.array([[aim[k] for k in keys]]),
+                                                    leads=np.array([[lead[k] for k in keys]]))
             pianist.forget_strikes()
             played = rollout.rollout(env, pianist, seed=0)
             result.env_steps += played.steps
             scores = played.metrics(with_audio=False)
             errors = stroke_errors(pianist, env, c)
+            timing = stroke_timing(pianist, env)
             heard = [e for e in errors.values() if e is not None]
             row = {"intensity": c, "performance": iteration, "note_f1": scores["note_f1"],
                    "onset_f1": scores["onset_f1"], "velocity_f1": scores["velocity_f1"],
                    "on_time": len(heard), "within_8": int(np.sum(np.abs(heard) <= 8)) if heard else 0,
+                   "off_time": sum(d is not None and d != 0 for d in timing.values()),
+                   "retimed": sum(v != 0 for v in lead.values()),  # strikes this performance started off their step
                    "env_steps": result.env_steps}
             result.history.append(row)
             if on_performance is not None:
                 on_performance(row)
             total = score(scores)
             if best is None or total > best[0]:
-                best = (total, dict(aim), iteration)
-            for k, error in errors.items():
-                if error is None:
-                    if k in last_on_time and aim[k] != last_on_time[k]:  # lost by its own correction
-                        aim[k], gain[k] = last_on_time[k], gain[k] / 2
-                    continue
-                last_on_time[k] = aim[k]
-                if abs(error) > settings.tolerance:
-                    aim[k] = float(np.clip(aim[k] - gain[k] * error, -settings.limit, settings.limit))
+                best = (total, dict(aim), dict(lead), iteration)
+            for k in keys:
+                error, off = errors[k], timing[k]
+                if error is not None:
+                    last_on_time[k] = (aim[k], lead[k])
+                    if abs(error) > settings.tolerance:
+                        aim[k] = float(np.clip(aim[k] - gain[k] * error, -settings.limit, settings.limit))
+                elif k in last_on_time and (aim[k], lead[k]) != last_on_time[k]:  # lost by its own correction
+                    (aim[k], lead[k]), gain[k] = last_on_time[k], gain[k] / 2
+                elif off is not None:  # a step or two early or late: strike it that much sooner (or later)
+                    last_near[k] = lead[k]
+                    if retiming and k not in settled:
+                        lead[k] = int(np.clip(lead[k] + off, -settings.max_lead, settings.max_lead))
+                elif k in last_near and lead[k] != last_near[k]:  # silent at its new lead: back, for good
+                    lead[k] = last_near[k]
+                    settled.add(k)
         offsets.append([best[1][k] for k in keys])
-        result.chosen[c] = best[2]
+        leads.append([best[2][k] for k in keys])
+        result.chosen[c] = best[3]
     result.rehearsal = kinematic.Rehearsal(np.array(settings.intensities, dtype=np.float64), strokes,
-                                           np.array(offsets, dtype=np.float64))
+                                           np.array(offsets, dtype=np.float64),
+                                           leads=np.array(leads, dtype=np.int64) if retimes else None)
     return result
 
 
@@ -341,6 +431,9 @@ def save(directory: Path, song, result: Result) -> Path:
                       "settings": {**asdict(settings), "intensities": list(settings.intensities)},
                       "chosen": {str(c): i for c, i in result.chosen.items()},
                       "fingers": result.fingers,
+                      # per intensity rehearsed, how many strikes start off their written step
+                      "retimed": None if result.rehearsal.leads is None else {
+                          str(c): int(np.count_nonzero(row)) for c, row in zip(settings.intensities, result.rehearsal.leads)},
                       "fingerings": {k: (None if v is None else round(v, 4)) for k, v in result.fingerings.items()}},
         "device": "cpu",
         "host": {"cpus": os.cpu_count(), "machine": platform.machine(), "cpu_model": hardware.cpu_info()["model"]},

@@ -323,8 +323,11 @@ def rehearsal_note(rows, sweeps) -> str:
     where = "the other fingers of its hand" + ("" if reach is None else f" and those of either hand within {reach * 100:g} cm")
     searched = (f", after playing each note it missed on {where}, {found} where that sounded more "
                 f"(`rehearsal.search_fingers`)" if found else "")
+    retimed = checkpoints.strikes_retimed(config)
+    timed = (f", and {retimed} strike{'s' * (retimed != 1)} heard a step or two early or late started that much "
+             f"sooner or later (at c = 1)" if retimed else "")
     return (f"The rehearsed kinematic pianist (`kinematic_rehearsed`: the same controller, each strike's velocity "
-            f"corrected by what it heard in {reh['train_steps']:,} env steps of its own performances{searched}, "
+            f"corrected by what it heard in {reh['train_steps']:,} env steps of its own performances{searched}{timed}, "
             f"`cantabile rehearse`) against the kinematic pianist at c = 1: " + ", ".join(parts) + swept + "." + chose)
 
 

@@ -72,6 +72,46 @@ def test_the_search_tries_a_note_on_its_hand_and_on_the_fingers_within_reach():
     assert any(set(rehearsal.candidate_fingers(pianist, s.onset, s.key, None)) for s in pianist.strokes)
 
 
+def test_a_rehearsed_lead_starts_a_strike_that_many_steps_early_and_it_sounds_then():
+    """A lead moves the step a strike is driven in (the nearest rehearsed intensity's),
+    never before the finger lets go of its previous key; in the simulator the key then
+    sounds that much earlier."""
+    env = CantabileEnv(songs.load("twinkle"), TaskConfig(intensity=1.0), seed=0)
+    env.reset(seed=0)
+    plain = kinematic.KinematicPianist(env)
+    rollout.rollout(env, plain, seed=0)
+    timing = rehearsal.stroke_timing(plain, env)
+    assert sum(d == 0 for d in timing.values()) == sum(e is not None for e in rehearsal.stroke_errors(plain, env, 1.0).values())
+    # a stroke on time whose finger has waited long since its last note: strike it a step early
+    strokes = plain.strokes
+    gap = {}
+    for s in strokes:
+        before = [o for o in strokes if o.finger == s.finger and o.onset < s.onset]
+        gap[s] = s.onset - max((o.release for o in before), default=0)
+    moved = max((s for s in strokes if timing[(s.finger, s.onset, s.key)] == 0), key=lambda s: gap[s])
+    table = np.array([(s.finger, s.onset, s.key) for s in strokes])
+    leads = np.zeros((2, len(strokes)), dtype=np.int64)
+    leads[0, strokes.index(moved)] = 1  # at c = 1 only; c = 1.5 strikes it in its step
+    r = kinematic.Rehearsal(np.array([1.0, 1.5]), table, np.zeros((2, len(strokes))), leads=leads)
+    assert r.lead(moved, 1.2) == 1 and r.lead(moved, 1.4) == 0
+    assert r.lead(next(s for s in strokes if s != moved), 1.0) == 0
+    env.reset(seed=0)
+    early = kinematic.KinematicPianist(env, rehearsal=r)
+    assert early.next_strike(moved.finger, moved.onset - 1, 1.0).start == moved.onset - 1
+    assert early.next_strike(moved.finger, moved.onset - 1, 1.5).start == moved.onset
+    rollout.rollout(env, early, seed=0)
+    assert rehearsal.stroke_timing(early, env)[(moved.finger, moved.onset, moved.key)] == -1
+    # a lead never starts a strike before its finger lets go of the key before it
+    second = next(s for s in strokes if early._by_finger[s.finger].index(s) > 0 and s != moved)
+    lift = early._lift_steps[second.finger][early._by_finger[second.finger].index(second) - 1]
+    leads[0, strokes.index(second)] = second.onset - lift + 2
+    env.reset(seed=0)
+    crowded = kinematic.KinematicPianist(env, rehearsal=kinematic.Rehearsal(r.intensities, table, r.offsets, leads=leads))
+    assert crowded.next_strike(second.finger, lift, 1.0).start == lift
+    with pytest.raises(ValueError, match="leads must have the offsets' shape"):
+        kinematic.Rehearsal(np.array([1.0]), table, np.zeros((1, len(strokes))), leads=np.zeros((2, len(strokes))))
+
+
 def test_settings_refuse_what_cannot_be_rehearsed():
     with pytest.raises(ValueError, match="increasing"):
         rehearsal.Settings(intensities=(1.0, 0.5))
@@ -83,12 +123,16 @@ def test_settings_refuse_what_cannot_be_rehearsed():
         rehearsal.Settings(tolerance=-1)
     with pytest.raises(ValueError, match="finger_passes must be at least 0"):
         rehearsal.Settings(finger_passes=-1)
+    with pytest.raises(ValueError, match="max_lead must be from 0 to 2 steps"):
+        rehearsal.Settings(max_lead=3)
+    with pytest.raises(ValueError, match="retime_after must be at least 1"):
+        rehearsal.Settings(retime_after=0)
 
 
 @pytest.fixture(scope="module")
 def rehearsed(tmp_path_factory):
     """Twinkle rehearsed at c = 1 for two performances (the second is the corrected one), on
-    its fingering as chosen (no search for fingers)."""
+    its fingering as chosen (no search for fingers, no strike moved in time)."""
     song = songs.load("twinkle")
     settings = rehearsal.Settings(iterations=2, intensities=(1.0,), finger_passes=0)
     result = rehearsal.rehearse(song, settings)
@@ -251,6 +295,42 @@ def test_a_search_for_fingers_keeps_what_sounds_more_and_the_rehearsal_replays_i
     assert (scores["note_f1"], scores["onset_f1"]) == (performance["note_f1"], performance["onset_f1"])
 
 
+def test_a_rehearsal_again_with_an_earlier_ones_fingers_plays_them_and_refuses_another_song(rehearsed, capsys, tmp_path):
+    song, result, directory = rehearsed
+    again = rehearsal.rehearse(song, rehearsal.Settings(iterations=3, retime_after=1, intensities=(1.0,)),
+                               fingers_from=directory)
+    assert np.array_equal(again.rehearsal.strokes, result.rehearsal.strokes)
+    assert again.fingering == result.fingering and again.fingerings == {result.fingering: None}
+    assert again.env_steps == 3 * 158  # three performances: no choice of fingering, no search
+    first, replay, retimed = again.history
+    assert first["note_f1"] == result.history[0]["note_f1"]
+    # The strike times are rehearsed from the best performance so far, played again first;
+    # each strike heard off its step there is then started that much sooner or later.
+    assert {k: v for k, v in replay.items() if k not in ("performance", "env_steps")} == \
+        {k: v for k, v in first.items() if k not in ("performance", "env_steps")}
+    assert first["retimed"] == replay["retimed"] == 0 and retimed["retimed"] == replay["off_time"] > 0
+    rehearsal.save(tmp_path / "retimed", song, again)
+    config = checkpoints.read_config(tmp_path / "retimed")
+    kept = again.chosen[1.0]
+    assert checkpoints.strikes_retimed(config) == again.history[kept]["retimed"] == np.count_nonzero(again.rehearsal.leads)
+    env, policy = rollout.build_policy(tmp_path / "retimed", song, 1.0)  # replays with the leads it kept
+    scores = rollout.rollout(env, policy).metrics(with_audio=False)
+    assert scores["onset_f1"] == again.history[kept]["onset_f1"]
+    with pytest.raises(ValueError, match="it rehearsed 'twinkle', not 'nocturne'"):
+        rehearsal.fingers_of(directory, songs.load("nocturne"))
+    with pytest.raises(ValueError, match="not plan 7"):
+        rehearsal.fingers_of(directory, song, kinematic.PLANS[7])
+    out = tmp_path / "again"
+    assert cli_main(["rehearse", "--song", "nocturne", "--fingers-from", str(directory), "--out", str(out)]) == 2
+    assert "not 'nocturne'" in capsys.readouterr().err
+    assert cli_main(["rehearse", "--song", "twinkle", "--fingers-from", str(directory), "--finger-passes", "1",
+                     "--out", str(out)]) == 2
+    assert "give neither --fingering nor --finger-passes" in capsys.readouterr().err
+    assert cli_main(["rehearse", "--song", "twinkle", "--fingers-from", str(tmp_path), "--out", str(out)]) == 2
+    assert "cannot take fingers from" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_cli_rehearse_names_bad_intensities(capsys, tmp_path):
     assert cli_main(["rehearse", "--song", "twinkle", "--intensities", "1.5", "1.0", "--out", str(tmp_path)]) == 2
     assert "distinct and increasing" in capsys.readouterr().err
@@ -258,6 +338,8 @@ def test_cli_rehearse_names_bad_intensities(capsys, tmp_path):
     assert "tolerance must be at least 0" in capsys.readouterr().err
     assert cli_main(["rehearse", "--song", "twinkle", "--finger-passes", "-1", "--out", str(tmp_path)]) == 2
     assert "finger_passes must be at least 0" in capsys.readouterr().err
+    assert cli_main(["rehearse", "--song", "twinkle", "--max-lead", "3", "--out", str(tmp_path)]) == 2
+    assert "max_lead must be from 0 to 2 steps" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
 
 
@@ -284,6 +366,8 @@ def test_cli_help_names_the_default_settings():
     assert "default " + " ".join(f"{c:g}" for c in rehearsal.Settings().intensities) in helps["intensities"]
     assert f"default {rehearsal.Settings().tolerance:g}," in helps["tolerance"]
     assert f"default {rehearsal.Settings().finger_passes}," in helps["finger_passes"]
+    assert f"default {rehearsal.Settings().max_lead}," in helps["max_lead"]
+    assert f"default {rehearsal.Settings().retime_after}," in helps["retime_after"]
 
 
 def test_cli_offers_the_pianists_fingerings():

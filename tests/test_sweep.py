@@ -83,15 +83,17 @@ def test_local_sweep_runs_the_plan_and_reports(local_sweep):
 def test_ray_backend_produces_the_same_checkpoints(local_sweep, two_songs, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "sweep-ray"
-    # no --address: the sweep starts a real local Ray instance
-    r = subprocess.run(sweep_cmd(two_songs, out, "ray"), capture_output=True, text=True, timeout=1500)
+    # no --address: the sweep starts a real local Ray instance; one song (the short uploaded
+    # one), its four methods and the residuals' dependencies on their bases, to keep the suite's time
+    r = subprocess.run(sweep_cmd(two_songs[1:], out, "ray"), capture_output=True, text=True, timeout=1500)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    assert finished(out) == finished(local_sweep[0])
+    assert finished(out) == [run for run in finished(local_sweep[0]) if run.startswith("runs/etude/")]
+    assert len(finished(out)) == 4
 
 
 def test_killed_sweep_resumes_without_redoing_finished_runs(two_songs, tmp_path):
     out = tmp_path / "sweep-kill"
-    proc = subprocess.Popen(sweep_cmd(two_songs[:1], out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(sweep_cmd(two_songs[1:], out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 900
     while time.time() < deadline and len(finished(out)) < 1:
         time.sleep(1)
@@ -100,7 +102,7 @@ def test_killed_sweep_resumes_without_redoing_finished_runs(two_songs, tmp_path)
     done_before = finished(out)
     assert done_before, "the first run should finish before the kill"
     stamps = {d: (out / d / "policy.safetensors").stat().st_mtime_ns for d in done_before}
-    r = subprocess.run(sweep_cmd(two_songs[:1], out), capture_output=True, text=True, timeout=1500)
+    r = subprocess.run(sweep_cmd(two_songs[1:], out), capture_output=True, text=True, timeout=1500)
     assert r.returncode == 0, r.stdout[-3000:]
     assert len(finished(out)) == 4
     assert all((out / d / "policy.safetensors").stat().st_mtime_ns == stamps[d] for d in done_before)

@@ -45,7 +45,7 @@ def add_commands(sub) -> None:
     p = sub.add_parser("rehearse", help="the kinematic pianist plays a song over and over and corrects each strike's "
                                         "velocity by the error it heard; writes a checkpoint (no network)")
     p.add_argument("--song", required=True)
-    p.add_argument("--iterations", type=positive_int, default=None, help="performances per intensity (default 15, rehearsal.Settings)")
+    p.add_argument("--iterations", type=positive_int, default=None, help="performances per intensity (default 25, rehearsal.Settings)")
     p.add_argument("--intensities", type=positive_number, nargs="+", default=None,
                    help="the intensities c to rehearse at, increasing (default 0.5 0.75 1 1.25 1.5); between "
                         "them the corrections are interpolated")
@@ -58,6 +58,15 @@ def add_commands(sub) -> None:
     p.add_argument("--finger-passes", type=int, default=None,
                    help="passes of the search for fingers that sound the notes the fingering misses, before the "
                         "velocities are rehearsed (default 1, rehearsal.Settings; 0: play the fingering as it is)")
+    p.add_argument("--fingers-from", type=Path, default=None, metavar="DIR",
+                   help="rehearse with the fingers an earlier rehearsal of this song on this plan found (its "
+                        "checkpoint directory): no choice of fingering and no search, only the strikes")
+    p.add_argument("--retime-after", type=int, default=None,
+                   help="performances per intensity that correct the velocities alone; the rest also move the "
+                        "strikes heard a step or two early or late (default 15, rehearsal.Settings)")
+    p.add_argument("--max-lead", type=int, default=None,
+                   help="steps those strikes may be moved (default 2, rehearsal.Settings; 0: every strike in "
+                        "its written step, the velocities alone go on being corrected)")
     p.add_argument("--quiet", action="store_true", help="do not print a line per performance")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=cmd_rehearse)
@@ -111,6 +120,7 @@ def cmd_rehearse(args) -> int:
     song = load_song(args.song)
     try:
         given = {"iterations": args.iterations, "tolerance": args.tolerance, "finger_passes": args.finger_passes,
+                 "max_lead": args.max_lead, "retime_after": args.retime_after,
                  "intensities": tuple(args.intensities) if args.intensities else None}
         settings = rehearsal.Settings(**{k: v for k, v in given.items() if v is not None})
     except ValueError as error:
@@ -120,7 +130,8 @@ def cmd_rehearse(args) -> int:
         if not args.quiet:
             print(f"c {row['intensity']:.2f} performance {row['performance']:>2}: Note F1 {row['note_f1']:.3f}  "
                   f"Onset F1 {row['onset_f1']:.3f}  Velocity F1 {row['velocity_f1']:.3f}  "
-                  f"on time {row['on_time']}, within 8 of g_cmd {row['within_8']}", flush=True)
+                  f"on time {row['on_time']}, within 8 of g_cmd {row['within_8']}, a step or two off "
+                  f"{row['off_time']}" + (f", {row['retimed']} started off their step" if row["retimed"] else ""), flush=True)
 
     def moved(change):
         if not args.quiet:
@@ -128,7 +139,16 @@ def cmd_rehearse(args) -> int:
             print(f"fingers: key {change['key']} at step {change['onset']} {was} to finger "
                   f"{change['to']}: Note F1 + Onset F1 {change['score']:.3f} ({change['performances']} performances)", flush=True)
 
-    result = rehearsal.rehearse(song, settings, fingering=args.fingering, on_performance=show, on_fingers=moved)
+    if args.fingers_from is not None and (args.fingering != "auto" or args.finger_passes):
+        raise UsageError("--fingers-from takes the earlier rehearsal's fingering and fingers: give neither "
+                         "--fingering nor --finger-passes with it")
+    if args.fingers_from is not None:
+        try:
+            rehearsal.fingers_of(args.fingers_from, song)  # refused before any performance
+        except ValueError as error:
+            raise UsageError(str(error)) from None
+    result = rehearsal.rehearse(song, settings, fingering=args.fingering, on_performance=show, on_fingers=moved,
+                                fingers_from=args.fingers_from)
     out = rehearsal.save(args.out, song, result)
     kept = ", ".join(f"c {c:g}: performance {i}" for c, i in result.chosen.items())
     print(f"kept {kept}\ncheckpoint: {out}")
