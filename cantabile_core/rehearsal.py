@@ -21,14 +21,16 @@ so the performance keeps wandering (at tolerance 2, nocturne's strikes within 8 
 A stroke that was sounding on time and is lost after its own correction goes back to the
 last aim at which it sounded, and its gain halves (a different strike can land late).
 
-The same performances correct when each strike starts. A stroke whose key sounded d steps
-from its written step (|d| <= 2, `stroke_timing`) starts its strike d steps sooner in the
-next (`kinematic.Rehearsal.leads`, within `Settings.max_lead`): the sensed onset is the step the
-key crosses its threshold, and a soft strike, or one whose finger is still arriving, takes
-more than one 50 ms step to get there. A stroke silent at its new lead goes back to the
-last lead at which it sounded near its step and keeps it. On nocturne at c = 1, with the
-shipped rehearsal's fingers, the performance kept of 15 scores Note F1 / Onset F1 /
-Velocity F1 0.740 / 0.604 / 0.486 with the leads and 0.735 / 0.557 / 0.466 without. The corrections of
+After `Settings.retime_after` performances it starts again from the best so far and also
+corrects when each strike starts. A stroke whose key sounded d steps from its written step
+(|d| <= 2, `stroke_timing`) starts its strike d steps sooner in the next
+(`kinematic.Rehearsal.leads`, within `Settings.max_lead`; the hand's plan does not move): the
+sensed onset is the step the key crosses its threshold, and a soft strike, or one whose
+finger is still arriving, takes more than one 50 ms step to get there. A stroke silent at
+its new lead goes back to the last lead at which it sounded near its step and keeps it. On
+nocturne at c = 1 (the session-25 rehearsal's fingers, `cantabile rehearse --song nocturne
+--intensities 1 --fingers-from ...`), the performance kept of 25 scores Note F1 / Onset F1 /
+Velocity F1 0.740 / 0.631 / 0.459, and 0.735 / 0.555 / 0.473 with `--max-lead 0`. The corrections of
 the performance that scored best (Note F1 + Onset F1 + Velocity F1, the uncorrected one
 included, so rehearsal never keeps a worse performance than it started from) are kept.
 
@@ -42,11 +44,13 @@ c = 1); on twinkle and Clair de Lune the labels do.
 
 Then it searches, by playing, for fingers that sound what that fingering misses
 (`search_fingers`): each note that did not sound in its written step is tried on each
-other finger of its hand, and a change is kept only where it raises Note F1 + Onset F1.
+other finger of its hand and on the fingers of either hand within reach of it, and a
+change is kept only where it raises Note F1 + Onset F1.
 A fingering written for a human hand asks this one for what it cannot do (a thumb on a
 black key, a stretch past its reach), and whether another finger sounds the note depends
 on the passage around it, so only playing it tells. The velocities are then rehearsed
-on the fingers it kept.
+on the fingers it kept (or on those an earlier rehearsal of the song on the same plan
+found: `fingers_from`, `cantabile rehearse --fingers-from DIR`, no choice and no search).
 
 Rehearsing at a few intensities and interpolating between them (`kinematic.Rehearsal`)
 lets the intensity command move freely at run time. No network and no reward are
@@ -54,7 +58,8 @@ involved: a rehearsal is N rollouts of the score-driven pianist, minutes of simu
 
 A rehearsal ships as a checkpoint directory (`checkpoints.py`): its config names the
 method `kinematic_rehearsed`, the kinematic plan's fingerprint and how it was rehearsed;
-its tensors hold the corrections. It replays on that plan and calibration only.
+its tensors hold each note's finger and the corrections (aims, and leads where it moved
+strikes in time). It replays on that plan and calibration only.
 """
 
 import json
@@ -82,9 +87,9 @@ TIMING_WINDOW = 2
 
 @dataclass(frozen=True)
 class Settings:
-    """How a song is rehearsed (the defaults were chosen on nocturne and Clair de Lune: at
-    c = 1, the performance kept of 15 has 82-88% of its on-time strikes within 8 of g_cmd
-    on the three songs, `checkpoints/<song>/kinematic_rehearsed/metrics.jsonl`)."""
+    """How a song is rehearsed (the velocity settings were chosen on nocturne and Clair de
+    Lune, when a rehearsal was 15 performances of velocity correction alone: at c = 1 the
+    performance kept had 82-88% of its on-time strikes within 8 of g_cmd on the three songs)."""
 
     iterations: int = 25  # performances per intensity, the uncorrected first one included
     gain: float = 0.5  # of the error heard, per performance
@@ -97,6 +102,11 @@ class Settings:
     # `max_lead` steps (`kinematic.Rehearsal.leads`; 0: the velocities alone go on being corrected).
     retime_after: int = 15
     max_lead: int = 2
+    # MIDI velocity: a strike moved in time that sounds in its step more than this below
+    # g_cmd goes back (on nocturne at c = 1.5, the strikes a lead brought into their step
+    # sounded 60 below g_cmd on average, and the kept performance's loudness followed the
+    # command with slope 0.74 rather than 0.98).
+    retime_softest: float = 16.0
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -107,6 +117,8 @@ class Settings:
             raise ValueError(f"finger_passes must be at least 0, got {self.finger_passes}")
         if self.retime_after < 1:
             raise ValueError(f"retime_after must be at least 1, got {self.retime_after}")
+        if self.retime_softest <= 0:
+            raise ValueError(f"retime_softest must be above 0, got {self.retime_softest:g}")
         if not 0 <= self.max_lead <= TIMING_WINDOW:
             raise ValueError(f"max_lead must be from 0 to {TIMING_WINDOW} steps, got {self.max_lead}")
         if not 0 <= self.tolerance < self.limit:
@@ -297,8 +309,9 @@ def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan,
 def fingers_of(directory: Path, song, plan: Optional[kinematic.Plan] = None) -> Tuple[str, np.ndarray, Optional[dict]]:
     """The fingering, strokes (n, 3: finger, onset, key) and search record of the rehearsal
     checkpoint in `directory`, for rehearsing `song` again on `plan` (the current one when
-    None) with the fingers it found: a ValueError unless it is a rehearsal of this song on
-    this plan (a search's fingers are what sounded on its plan)."""
+    None) with the fingers it found (the record says where from, and the env steps finding
+    them took): a ValueError unless it is a rehearsal of this song on this plan (a search's
+    fingers are what sounded on its plan)."""
     plan = plan or kinematic.PLAN
     try:
         ckpt = checkpoints.load_checkpoint(Path(directory))
@@ -315,7 +328,11 @@ def fingers_of(directory: Path, song, plan: Optional[kinematic.Plan] = None) -> 
                          f"(or another calibration), not plan {plan.version}")
     strokes = ckpt.tensors["rehearsal.strokes"].numpy().astype(np.int64).reshape(-1, 3)
     fingers = config["rehearsal"].get("fingers")
-    source = {"path": str(directory), "created": config.get("created"), "steps": config["steps"]}
+    # The env steps its choice of fingering and its search took: those before its first
+    # performance of the velocities, which its log records cumulatively.
+    rows = [r["step"] for r in checkpoints.read_metrics(Path(directory))]
+    found = max(rows[0] - (rows[1] - rows[0]), 0) if len(rows) > 1 else 0
+    source = {"path": str(directory), "created": config.get("created"), "env_steps": found}
     return checkpoints.rehearsed_fingering(config), strokes, {**(fingers or {}), "from": source}
 
 
@@ -331,9 +348,10 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
     search keeps."""
     plan = plan or kinematic.PLAN
     result = Result(rehearsal=None, plan=plan, settings=settings)
-    if fingers_from is not None:
+    if fingers_from is not None:  # its steps count what finding those fingers took
         result.fingering, strokes, result.fingers = fingers_of(fingers_from, song, plan)
         result.fingerings = {result.fingering: None}
+        result.env_steps = result.fingers["from"]["env_steps"]
     else:
         result.fingerings, result.env_steps = choose_fingering(song, settings, plan, fingering)
         result.fingering = max(result.fingerings, key=lambda f: result.fingerings[f] or 0.0)
@@ -375,21 +393,29 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
             errors = stroke_errors(pianist, env, c)
             timing = stroke_timing(pianist, env)
             heard = [e for e in errors.values() if e is not None]
+            # A strike moved in time that sounds in its step far softer than asked only just
+            # reached the key's threshold: its timing was bought with its loudness. Such a
+            # performance is not kept, and the strike goes back to its last lead, for good.
+            muffled = {k for k in keys if lead[k] and errors[k] is not None and errors[k] < -settings.retime_softest}
             row = {"intensity": c, "performance": iteration, "note_f1": scores["note_f1"],
                    "onset_f1": scores["onset_f1"], "velocity_f1": scores["velocity_f1"],
                    "on_time": len(heard), "within_8": int(np.sum(np.abs(heard) <= 8)) if heard else 0,
                    "off_time": sum(d is not None and d != 0 for d in timing.values()),
                    "retimed": sum(v != 0 for v in lead.values()),  # strikes this performance started off their step
+                   "muffled": len(muffled),  # of them, sounded in their step far softer than asked
                    "env_steps": result.env_steps}
             result.history.append(row)
             if on_performance is not None:
                 on_performance(row)
             total = score(scores)
-            if best is None or total > best[0]:
+            if not muffled and (best is None or total > best[0]):
                 best = (total, dict(aim), dict(lead), iteration)
             for k in keys:
                 error, off = errors[k], timing[k]
-                if error is not None:
+                if k in muffled:
+                    lead[k] = last_near.get(k, 0)
+                    settled.add(k)
+                elif error is not None:
                     last_on_time[k] = (aim[k], lead[k])
                     if abs(error) > settings.tolerance:
                         aim[k] = float(np.clip(aim[k] - gain[k] * error, -settings.limit, settings.limit))

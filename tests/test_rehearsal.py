@@ -127,6 +127,8 @@ def test_settings_refuse_what_cannot_be_rehearsed():
         rehearsal.Settings(max_lead=3)
     with pytest.raises(ValueError, match="retime_after must be at least 1"):
         rehearsal.Settings(retime_after=0)
+    with pytest.raises(ValueError, match="retime_softest must be above 0"):
+        rehearsal.Settings(retime_softest=0)
 
 
 @pytest.fixture(scope="module")
@@ -301,7 +303,8 @@ def test_a_rehearsal_again_with_an_earlier_ones_fingers_plays_them_and_refuses_a
                                fingers_from=directory)
     assert np.array_equal(again.rehearsal.strokes, result.rehearsal.strokes)
     assert again.fingering == result.fingering and again.fingerings == {result.fingering: None}
-    assert again.env_steps == 3 * 158  # three performances: no choice of fingering, no search
+    # three performances (no choice of fingering, no search), and the two the fixture's choice took
+    assert again.env_steps == 5 * 158 and again.fingers["from"]["env_steps"] == 2 * 158
     first, replay, retimed = again.history
     assert first["note_f1"] == result.history[0]["note_f1"]
     # The strike times are rehearsed from the best performance so far, played again first;
@@ -312,6 +315,7 @@ def test_a_rehearsal_again_with_an_earlier_ones_fingers_plays_them_and_refuses_a
     rehearsal.save(tmp_path / "retimed", song, again)
     config = checkpoints.read_config(tmp_path / "retimed")
     kept = again.chosen[1.0]
+    assert again.history[kept]["muffled"] == 0  # none of its strikes moved in time sounds far softer than asked
     assert checkpoints.strikes_retimed(config) == again.history[kept]["retimed"] == np.count_nonzero(again.rehearsal.leads)
     env, policy = rollout.build_policy(tmp_path / "retimed", song, 1.0)  # replays with the leads it kept
     scores = rollout.rollout(env, policy).metrics(with_audio=False)
@@ -368,6 +372,7 @@ def test_cli_help_names_the_default_settings():
     assert f"default {rehearsal.Settings().finger_passes}," in helps["finger_passes"]
     assert f"default {rehearsal.Settings().max_lead}," in helps["max_lead"]
     assert f"default {rehearsal.Settings().retime_after}," in helps["retime_after"]
+    assert f"default {rehearsal.Settings().retime_softest:g}," in helps["retime_softest"]
 
 
 def test_cli_offers_the_pianists_fingerings():

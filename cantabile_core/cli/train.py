@@ -67,6 +67,9 @@ def add_commands(sub) -> None:
     p.add_argument("--max-lead", type=int, default=None,
                    help="steps those strikes may be moved (default 2, rehearsal.Settings; 0: every strike in "
                         "its written step, the velocities alone go on being corrected)")
+    p.add_argument("--retime-softest", type=float, default=None,
+                   help="a strike moved in time that sounds this far below g_cmd (MIDI velocity) goes back, and its "
+                        "performance is not kept (default 16, rehearsal.Settings; 127: never)")
     p.add_argument("--quiet", action="store_true", help="do not print a line per performance")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=cmd_rehearse)
@@ -121,6 +124,7 @@ def cmd_rehearse(args) -> int:
     try:
         given = {"iterations": args.iterations, "tolerance": args.tolerance, "finger_passes": args.finger_passes,
                  "max_lead": args.max_lead, "retime_after": args.retime_after,
+                 "retime_softest": args.retime_softest,
                  "intensities": tuple(args.intensities) if args.intensities else None}
         settings = rehearsal.Settings(**{k: v for k, v in given.items() if v is not None})
     except ValueError as error:
@@ -131,7 +135,8 @@ def cmd_rehearse(args) -> int:
             print(f"c {row['intensity']:.2f} performance {row['performance']:>2}: Note F1 {row['note_f1']:.3f}  "
                   f"Onset F1 {row['onset_f1']:.3f}  Velocity F1 {row['velocity_f1']:.3f}  "
                   f"on time {row['on_time']}, within 8 of g_cmd {row['within_8']}, a step or two off "
-                  f"{row['off_time']}" + (f", {row['retimed']} started off their step" if row["retimed"] else ""), flush=True)
+                  f"{row['off_time']}" + (f", {row['retimed']} started off their step ({row['muffled']} of them too soft)"
+                                         if row["retimed"] else ""), flush=True)
 
     def moved(change):
         if not args.quiet:
