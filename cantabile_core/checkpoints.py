@@ -72,7 +72,7 @@ def kinematic_base(env, base: Optional[dict] = None):
 
 
 # A rehearsal (`rehearsal.py`) is a checkpoint too: the kinematic pianist on the plan its
-# config records, with the velocity corrections its tensors hold.
+# config records, with the corrections its tensors hold (velocity aims, and leads in time).
 REHEARSAL_TENSORS = ("rehearsal.intensities", "rehearsal.strokes", "rehearsal.offsets")
 REHEARSAL_LEADS = "rehearsal.leads"  # when each strike starts; absent from rehearsals made before it (all 0)
 
