@@ -27,10 +27,13 @@ corrects when each strike starts. A stroke whose key sounded d steps from its wr
 (`kinematic.Rehearsal.leads`, within `Settings.max_lead`; the hand's plan does not move): the
 sensed onset is the step the key crosses its threshold, and a soft strike, or one whose
 finger is still arriving, takes more than one 50 ms step to get there. A stroke silent at
-its new lead goes back to the last lead at which it sounded near its step and keeps it. On
+its new lead goes back to the last lead at which it sounded near its step and keeps it;
+one that sounds in its step more than `Settings.retime_softest` below g_cmd has only just
+reached the key's threshold, so it goes back too, and no performance with one is kept. On
 nocturne at c = 1 (the session-25 rehearsal's fingers, `cantabile rehearse --song nocturne
 --intensities 1 --fingers-from ...`), the performance kept of 25 scores Note F1 / Onset F1 /
-Velocity F1 0.740 / 0.631 / 0.459, and 0.735 / 0.555 / 0.473 with `--max-lead 0`. The corrections of
+Velocity F1 0.735 / 0.564 / 0.464, 0.735 / 0.555 / 0.473 with `--max-lead 0`, and 0.740 /
+0.631 / 0.459 with `--retime-softest 127`, its onsets bought with loudness. The corrections of
 the performance that scored best (Note F1 + Onset F1 + Velocity F1, the uncorrected one
 included, so rehearsal never keeps a worse performance than it started from) are kept.
 
@@ -358,15 +361,15 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
     envs = _envs(song, settings.intensities, result.fingering)
     first = envs[settings.intensities[0]]
     result.env_spec = checkpoints.env_spec(first)
-    if fingers_from is None:
+    if fingers_from is None:  # the fingering's strokes, searched for better fingers
         strokes = np.array([(s.finger, s.onset, s.key) for s in
                             kinematic.KinematicPianist(first, plan=plan, fingering=result.fingering).strokes],
                            dtype=np.int64).reshape(-1, 3)
-    if settings.finger_passes and fingers_from is None:
-        nearest = min(settings.intensities, key=lambda c: abs(c - 1.0))
-        strokes, result.fingers, steps = search_fingers(envs[nearest], strokes, plan, result.fingering,
-                                                         settings.finger_passes, on_fingers)
-        result.env_steps += steps
+        if settings.finger_passes:
+            nearest = min(settings.intensities, key=lambda c: abs(c - 1.0))
+            strokes, result.fingers, steps = search_fingers(envs[nearest], strokes, plan, result.fingering,
+                                                             settings.finger_passes, on_fingers)
+            result.env_steps += steps
     offsets, leads = [], []
     retimes = settings.max_lead > 0 and settings.iterations > settings.retime_after
     for c in settings.intensities:
