@@ -75,6 +75,7 @@ def kinematic_base(env, base: Optional[dict] = None):
 # config records, with the corrections its tensors hold (velocity aims, and leads in time).
 REHEARSAL_TENSORS = ("rehearsal.intensities", "rehearsal.strokes", "rehearsal.offsets")
 REHEARSAL_LEADS = "rehearsal.leads"  # when each strike starts; absent from rehearsals made before it (all 0)
+REHEARSAL_PLACES = "rehearsal.places"  # the hand places it moved; absent from rehearsals made before it (none moved)
 
 
 def rehearsal_tensors(rehearsal: "kinematic.Rehearsal") -> Dict[str, torch.Tensor]:
@@ -82,6 +83,8 @@ def rehearsal_tensors(rehearsal: "kinematic.Rehearsal") -> Dict[str, torch.Tenso
     tensors = {name: torch.as_tensor(np.asarray(a)) for name, a in zip(REHEARSAL_TENSORS, arrays)}
     if rehearsal.leads is not None:
         tensors[REHEARSAL_LEADS] = torch.as_tensor(np.asarray(rehearsal.leads, dtype=np.int64))
+    if rehearsal.places is not None:
+        tensors[REHEARSAL_PLACES] = torch.as_tensor(np.asarray(rehearsal.places, dtype=np.float64))
     return tensors
 
 
@@ -104,7 +107,12 @@ def fingers_moved(config: dict) -> int:
 
 def notes_added(config: dict) -> int:
     """How many notes the fingering left out that a rehearsal's search found a finger for."""
-    return sum(change.get("from") is None for change in _search_changes(config))
+    return sum("to" in change and change.get("from") is None for change in _search_changes(config))
+
+
+def places_moved(config: dict) -> int:
+    """How many chords a rehearsal's search moved its hand's place for (`kinematic.Rehearsal.places`)."""
+    return len({(change["hand"], change["onset"]) for change in _search_changes(config) if "place" in change})
 
 
 def strikes_retimed(config: dict) -> int:
@@ -128,8 +136,9 @@ def _rehearsed(env, base: dict, fingering: str, tensors: Dict[str, torch.Tensor]
     plan = kinematic_plan(base, "rehearse the song again (cantabile rehearse)")
     env.reset()
     try:
-        leads = tensors[REHEARSAL_LEADS].numpy() if REHEARSAL_LEADS in tensors else None
-        rehearsal = kinematic.Rehearsal(*(tensors[name].numpy() for name in REHEARSAL_TENSORS), leads=leads)
+        optional = {field: tensors[name].numpy() for field, name in (("leads", REHEARSAL_LEADS), ("places", REHEARSAL_PLACES))
+                    if name in tensors}
+        rehearsal = kinematic.Rehearsal(*(tensors[name].numpy() for name in REHEARSAL_TENSORS), **optional)
         return kinematic.KinematicPianist(env, plan=plan, rehearsal=rehearsal, fingering=fingering)
     except ValueError as error:
         raise CheckpointError(f"this rehearsal cannot play {env.song.name!r}: {error}; rehearse it again "
@@ -157,7 +166,7 @@ def rehearsed_base_config(ckpt: "Checkpoint") -> dict:
 
 def rehearsal_of(tensors: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
     """A rehearsal's corrections among a checkpoint's tensors."""
-    return {name: tensors[name] for name in (*REHEARSAL_TENSORS, REHEARSAL_LEADS) if name in tensors}
+    return {name: tensors[name] for name in (*REHEARSAL_TENSORS, REHEARSAL_LEADS, REHEARSAL_PLACES) if name in tensors}
 
 
 def pianist_base(env, base: dict, tensors: Optional[Dict[str, torch.Tensor]] = None):

@@ -260,12 +260,22 @@ class Rehearsal:
     written step is started that much earlier (one before it, later). The sensed onset is
     the step the key crosses its threshold, and a soft strike, or one whose finger arrives
     late, takes longer than a control step to get there. A lead is a whole number of
-    steps, so between intensities the nearest rehearsed one's is used."""
+    steps, so between intensities the nearest rehearsed one's is used.
+
+    And where a hand goes for some of its chords (`places`): the plan puts a chord's place
+    at the mean of where its keys want the hand, which can leave one key beyond its
+    finger's reach or the forearm against the other hand's; the search moves a chord's
+    place where playing showed that more of it sounds (`rehearsal.search_fingers`). A place
+    is the same at every intensity."""
 
     intensities: np.ndarray  # (k,) increasing
     strokes: np.ndarray  # (n, 3) int: finger, onset, key of each stroke rehearsed
     offsets: np.ndarray  # (k, n): aim - g_cmd, in MIDI velocity
     leads: Optional[np.ndarray] = None  # (k, n) int: steps before the written onset its strike starts; None: all 0
+    # (m, 3): hand (0 right, 1 left), onset, and how far (m, across the keys, the way the
+    # hand's shift grows) the hand's place for its chord at that onset is moved from where
+    # the plan puts it (`KinematicPianist._plan_forearm`); None: no place moved.
+    places: Optional[np.ndarray] = None
 
     def __post_init__(self):
         k, n = len(self.intensities), len(self.strokes)
@@ -274,6 +284,9 @@ class Rehearsal:
                              f"got intensities {list(self.intensities)} and offsets {self.offsets.shape}")
         if self.leads is not None and np.shape(self.leads) != (k, n):
             raise ValueError(f"a rehearsal's leads must have the offsets' shape ({k}, {n}); got {np.shape(self.leads)}")
+        if self.places is not None and (np.ndim(self.places) != 2 or np.shape(self.places)[1] != 3
+                                        or not np.isin(np.asarray(self.places)[:, 0], (0, 1)).all()):
+            raise ValueError(f"a rehearsal's places must be rows of (hand 0 or 1, onset, metres); got shape {np.shape(self.places)}")
         object.__setattr__(self, "_index", {tuple(int(x) for x in row): i for i, row in enumerate(self.strokes)})
         object.__setattr__(self, "_finger", {(onset, key): finger for finger, onset, key in self._index})
 
@@ -282,6 +295,13 @@ class Rehearsal:
         if i is None:
             return 0.0
         return float(np.interp(intensity, self.intensities, self.offsets[:, i]))
+
+    def place(self, hand: int, onset: int) -> float:
+        """How far (m, along the hand's shift) the hand's place for its chord at `onset` moves."""
+        if self.places is None:
+            return 0.0
+        rows = [float(d) for h, o, d in self.places if int(h) == hand and int(o) == onset]
+        return rows[0] if rows else 0.0
 
     def lead(self, stroke: "Stroke", intensity: float) -> int:
         """Steps before its written onset that the stroke's strike starts, at the rehearsed
@@ -802,7 +822,8 @@ class KinematicPianist:
         any of its keys is held, then glides (a cosine ramp) to the next chord's place,
         arriving `arrive_early` steps before it;
         it leaves no later than `travel_steps` before the next chord, so a held key is let go
-        for a leap rather than the leap arriving late. `strokes`: the pianist's own when None."""
+        for a leap rather than the leap arriving late. `strokes`: the pianist's own when None,
+        and then a chord's place moves as its rehearsal says (`Rehearsal.places`)."""
         plan = np.zeros((2, steps, 2))
         for hand in (0, 1):
             chords: Dict[int, List[Stroke]] = {}
@@ -821,6 +842,8 @@ class KinematicPianist:
             places = np.array([[np.mean([self.key_points[s.key, 1] - self.press_offsets[s.finger, 1] for s in sounding[o]]),
                                 self.plan.forearm_ty_thumb if any(s.finger % 5 == 0 for s in sounding[o]) else self.plan.forearm_ty]
                                for o in times])
+            if strokes is None and self.rehearsal is not None:  # a place rehearsal moved (`Rehearsal.places`)
+                places[:, 0] += [self.rehearsal.place(hand, o) for o in times]
             free = [max(s.release - self.plan.release_lead for s in chords[o]) for o in times]
             path = np.repeat(places[:1], steps, axis=0)
             for i, onset in enumerate(times):

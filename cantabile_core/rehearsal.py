@@ -47,8 +47,10 @@ c = 1); on twinkle and Clair de Lune the labels do.
 
 Then it searches, by playing, for fingers that sound what that fingering misses
 (`search_fingers`): each note that did not sound in its written step is tried on each
-other finger of its hand and on the fingers of either hand within reach of it, and a
-change is kept only where it raises Note F1 + Onset F1.
+other finger of its hand and on the fingers of either hand within reach of it (never on a
+finger that plays another key meanwhile), and with its hand's place for its chord moved
+1 or 2 cm either way (`kinematic.Rehearsal.places`), and a change is kept only where it
+raises Note F1 + Onset F1.
 A fingering written for a human hand asks this one for what it cannot do (a thumb on a
 black key, a stretch past its reach), and whether another finger sounds the note depends
 on the passage around it, so only playing it tells. The velocities are then rehearsed
@@ -61,8 +63,8 @@ involved: a rehearsal is N rollouts of the score-driven pianist, minutes of simu
 
 A rehearsal ships as a checkpoint directory (`checkpoints.py`): its config names the
 method `kinematic_rehearsed`, the kinematic plan's fingerprint and how it was rehearsed;
-its tensors hold each note's finger and the corrections (aims, and leads where it moved
-strikes in time). It replays on that plan and calibration only.
+its tensors hold each note's finger and the corrections (aims, leads where it moved
+strikes in time, and the hand places it moved). It replays on that plan and calibration only.
 """
 
 import json
@@ -86,6 +88,9 @@ DEFAULT_INTENSITIES = (0.5, 0.75, 1.0, 1.25, 1.5)
 # steps: a stroke whose key sounded this near its written step, but not in it, is early or
 # late (`stroke_timing`), and rehearsal moves its strike by that much.
 TIMING_WINDOW = 2
+# m: the most one move of a chord's place may take it across the keys (two white keys);
+# further, the hand's other fingers lose their keys.
+MAX_PLACE_MOVE = 0.05
 
 
 @dataclass(frozen=True)
@@ -110,6 +115,9 @@ class Settings:
     # sounded 60 below g_cmd on average, and the kept performance's loudness followed the
     # command with slope 0.74 rather than 0.98).
     retime_softest: float = 16.0
+    # m across the keys: the search for fingers also tries each missed note's chord with its
+    # hand's place moved by each of these (`search_fingers`; empty: the places stay the plan's).
+    place_moves: Sequence[float] = (-0.02, -0.01, 0.01, 0.02)
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -126,6 +134,9 @@ class Settings:
             raise ValueError(f"max_lead must be from 0 to {TIMING_WINDOW} steps, got {self.max_lead}")
         if not 0 <= self.tolerance < self.limit:
             raise ValueError(f"tolerance must be at least 0 and below the limit {self.limit:g}, got {self.tolerance:g}")
+        if any(not 0 < abs(d) <= MAX_PLACE_MOVE for d in self.place_moves):
+            raise ValueError(f"place_moves must each be non-zero and at most {MAX_PLACE_MOVE:g} m either way, "
+                             f"got {list(self.place_moves)}")
         if not self.intensities or list(self.intensities) != sorted(set(self.intensities)):
             raise ValueError(f"intensities must be distinct and increasing, got {list(self.intensities)}")
         for c in self.intensities:
@@ -209,9 +220,16 @@ def choose_fingering(song, settings: Settings, plan: kinematic.Plan,
     return scores, steps
 
 
-def _uncorrected(intensity: float, strokes: np.ndarray) -> kinematic.Rehearsal:
-    """A rehearsal that only fingers `strokes` (finger, onset, key) and corrects nothing."""
-    return kinematic.Rehearsal(np.array([intensity]), strokes, np.zeros((1, len(strokes))))
+def _uncorrected(intensity: float, strokes: np.ndarray, places: Optional[np.ndarray] = None) -> kinematic.Rehearsal:
+    """A rehearsal that only fingers `strokes` (finger, onset, key), and moves the hand
+    places in `places` (`kinematic.Rehearsal.places`), and corrects nothing."""
+    return kinematic.Rehearsal(np.array([intensity]), strokes, np.zeros((1, len(strokes))), places=places)
+
+
+def _places(moved: Dict[Tuple[int, int], float]) -> Optional[np.ndarray]:
+    """{(hand, onset): metres} as `kinematic.Rehearsal.places` rows (None: none moved)."""
+    rows = [(h, o, d) for (h, o), d in sorted(moved.items()) if d != 0]
+    return np.array(rows, dtype=np.float64).reshape(-1, 3) if rows else None
 
 
 # m across the keys: the search for fingers also tries a note on the other hand's fingers
@@ -225,27 +243,42 @@ def candidate_fingers(pianist: kinematic.KinematicPianist, onset: int, key: int,
     """The fingers the search for fingers tries for the note (onset, key) now on `finger`
     (None: a note the fingering left out): every other finger of its hand, and each finger
     of either hand whose place (on the hand, where `pianist` plans the hand at the onset)
-    lies within `reach` across the keys of the key; never a thumb on a black key."""
+    lies within `reach` across the keys of the key; never a thumb on a black key, and never
+    a finger that plays another key while the note sounds (a finger holds one key at a
+    time). Two notes of one finger may overlap by the plan's `release_lead`, the step a
+    finger lets go of a key early to strike the next; a thumb's black key does not count,
+    the thumb never sounds one."""
+    release = next((r for k, o, r in kinematic.note_runs(pianist.task.targets.active) if (k, o) == (key, onset)), onset + 1)
+    lead = pianist.plan.release_lead
+    busy = {s.finger for s in pianist.strokes if (s.onset, s.key) != (onset, key) and s.onset < release - lead
+            and onset < s.release - lead and not (s.finger % 5 == 0 and pianist.key_is_black[s.key])}
     near = {f for f in range(10) if abs(pianist.key_points[key, 1] - pianist.finger_place(f, onset)) <= reach}
     own = set() if finger is None else set(range(5 * (finger // 5), 5 * (finger // 5) + 5))
-    return [f for f in sorted(own | near) if f != finger and not (f % 5 == 0 and pianist.key_is_black[key])]
+    return [f for f in sorted(own | near) if f != finger and f not in busy
+            and not (f % 5 == 0 and pianist.key_is_black[key])]
 
 
 def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan, fingering: str,
                    passes: int = 1, on_change: Optional[Callable[[dict], None]] = None,
-                   reach: float = SEARCH_REACH) -> Tuple[np.ndarray, dict, int]:
-    """Searches, by playing the song in `env`, for fingers that sound more of it than the
-    fingering gives: `strokes` (n, 3: finger, onset, key) played at the env's intensity,
-    uncorrected. Each pass takes the written notes that did not sound in their written
-    step, longest first: those the fingering plays, and those it left out. It plays the
-    song once with each finger that might sound the note instead: every other finger of
-    its hand, and each finger of either hand whose place lies within `reach` across the
-    keys of the note's key at its onset, never a thumb on a black key (this hand's thumb
-    cannot press one). The best of those is kept if it scores higher than the fingering
-    so far on Note F1 + Onset F1 (whether and when notes sound, which is what a fingering
-    decides; how loud is the velocity rehearsal's), and the next note is tried on the
-    fingering kept. Greedy coordinate ascent on a deterministic simulation, so the score
-    kept never falls.
+                   reach: float = SEARCH_REACH, place_moves: Sequence[float] = (),
+                   places: Optional[np.ndarray] = None) -> Tuple[np.ndarray, Optional[np.ndarray], dict, int]:
+    """Searches, by playing the song in `env`, for fingers and hand places that sound more
+    of it than the fingering gives: `strokes` (n, 3: finger, onset, key) played at the env's
+    intensity, uncorrected, the hands where the plan puts them (or `places` moves them). Each
+    pass takes the written notes that did not sound in their written step, longest first:
+    those the fingering plays, and those it left out. It plays the song once with each
+    finger that might sound the note instead: every other finger of its hand, and each
+    finger of either hand whose place lies within `reach` across the keys of the note's key
+    at its onset, never a thumb on a black key (this hand's thumb cannot press one) and
+    never a finger that plays another key meanwhile (`candidate_fingers`). And once with
+    the hand's place for the note's chord moved by each of `place_moves` (m across the
+    keys, `kinematic.Rehearsal.places`): a chord's place is the mean of where its keys want
+    the hand, which may leave a key out of its finger's reach or the forearm against the
+    other one. The best of those is kept if it scores higher than the fingering so far on
+    Note F1 + Onset F1 (whether and when notes sound, which is what a fingering decides;
+    how loud is the velocity rehearsal's), and the next note is tried on the fingering
+    kept. Greedy coordinate ascent on a deterministic simulation, so the score kept never
+    falls.
 
     A score's fingering is written for a human hand, and which finger sounds a note in
     this one depends on its context in the passage (the hand's place, the keys its
@@ -253,14 +286,16 @@ def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan,
     20 of the 79 labelled notes ask a thumb for a black key, and moving all of them to a
     free finger of the hand lowered Note F1 (README); where the hands play side by side,
     the other hand may be nearer. Returns the strokes kept (a note added where a finger
-    was found for it), what the search did (its scores, performances and each change,
-    `from` None for a note added) and the env steps it played."""
+    was found for it), the places moved (None: none), what the search did (its scores,
+    performances and each change: `from` None for a note added, `place` for a chord's
+    place moved) and the env steps it played."""
     intensity = env.task.intensity
     steps = 0
 
-    def play(table):
+    def play(table, moved):
         nonlocal steps
-        pianist = kinematic.KinematicPianist(env, plan=plan, fingering=fingering, rehearsal=_uncorrected(intensity, table))
+        pianist = kinematic.KinematicPianist(env, plan=plan, fingering=fingering,
+                                             rehearsal=_uncorrected(intensity, table, _places(moved)))
         played = rollout.rollout(env, pianist, seed=0)
         steps += played.steps
         scores = played.metrics(with_audio=False)
@@ -271,9 +306,10 @@ def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan,
     written = kinematic.note_runs(env.task.targets.active)
     frames = {(onset, key): release - onset for key, onset, release in written}
     table = np.array(strokes, dtype=np.int64).reshape(-1, 3)
-    best, missed, pianist = play(table)
+    moved = {} if places is None else {(int(h), int(o)): float(d) for h, o, d in places}
+    best, missed, pianist = play(table, moved)
     record = {"intensity": intensity, "passes": 0, "performances": 1, "reach": reach,
-              "score_before": round(best, 4), "changed": []}
+              "place_moves": [float(d) for d in place_moves], "score_before": round(best, 4), "changed": []}
     for _ in range(passes):
         record["passes"] += 1
         kept_any = False
@@ -290,15 +326,22 @@ def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan,
                 else:
                     candidate = table.copy()
                     candidate[i, 0] = other
-                trials.append((*play(candidate), candidate, other))
+                change = {"onset": note[0], "key": note[1], "from": finger, "to": other}
+                trials.append((*play(candidate, moved), candidate, moved, change))
                 record["performances"] += 1
+            if finger is not None:
+                chord = (finger // 5, note[0])
+                for d in place_moves:
+                    elsewhere = {**moved, chord: round(moved.get(chord, 0.0) + d, 6)}
+                    change = {"onset": note[0], "key": note[1], "hand": chord[0], "place": elsewhere[chord]}
+                    trials.append((*play(table, elsewhere), table, elsewhere, change))
+                    record["performances"] += 1
             if not trials:
                 continue
-            total, now_missed, now_pianist, candidate, other = max(trials, key=lambda t: t[0])
+            total, now_missed, now_pianist, candidate, now_moved, change = max(trials, key=lambda t: t[0])
             if total > best:
-                best, missed, table, pianist, kept_any = total, now_missed, candidate, now_pianist, True
-                change = {"onset": note[0], "key": note[1], "from": finger, "to": other, "score": round(total, 4),
-                          "performances": record["performances"]}
+                best, missed, table, moved, pianist, kept_any = total, now_missed, candidate, now_moved, now_pianist, True
+                change = {**change, "score": round(total, 4), "performances": record["performances"]}
                 record["changed"].append(change)
                 if on_change is not None:
                     on_change(change)
@@ -306,11 +349,13 @@ def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan,
             break
     record["score_after"] = round(best, 4)
     table = table[np.lexsort((table[:, 2], table[:, 1]))]  # by onset, then key, as a fingering lists them
-    return table, record, steps
+    return table, _places(moved), record, steps
 
 
-def fingers_of(directory: Path, song, plan: Optional[kinematic.Plan] = None) -> Tuple[str, np.ndarray, Optional[dict]]:
-    """The fingering, strokes (n, 3: finger, onset, key) and search record of the rehearsal
+def fingers_of(directory: Path, song, plan: Optional[kinematic.Plan] = None
+               ) -> Tuple[str, np.ndarray, Optional[np.ndarray], Optional[dict]]:
+    """The fingering, strokes (n, 3: finger, onset, key), hand places moved
+    (`kinematic.Rehearsal.places`, None: none) and search record of the rehearsal
     checkpoint in `directory`, for rehearsing `song` again on `plan` (the current one when
     None) with the fingers it found (the record says where from, and the env steps finding
     them took): a ValueError unless it is a rehearsal of this song on this plan (a search's
@@ -330,13 +375,14 @@ def fingers_of(directory: Path, song, plan: Optional[kinematic.Plan] = None) -> 
         raise ValueError(f"cannot take fingers from {directory}: it rehearsed on plan {base.get('plan')} "
                          f"(or another calibration), not plan {plan.version}")
     strokes = ckpt.tensors["rehearsal.strokes"].numpy().astype(np.int64).reshape(-1, 3)
+    places = ckpt.tensors[checkpoints.REHEARSAL_PLACES].numpy() if checkpoints.REHEARSAL_PLACES in ckpt.tensors else None
     fingers = config["rehearsal"].get("fingers")
     # The env steps its choice of fingering and its search took: those before its first
     # performance of the velocities, which its log records cumulatively.
     rows = [r["step"] for r in checkpoints.read_metrics(Path(directory))]
     found = max(rows[0] - (rows[1] - rows[0]), 0) if len(rows) > 1 else 0
     source = {"path": str(directory), "created": config.get("created"), "env_steps": found}
-    return checkpoints.rehearsed_fingering(config), strokes, {**(fingers or {}), "from": source}
+    return checkpoints.rehearsed_fingering(config), strokes, places, {**(fingers or {}), "from": source}
 
 
 def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", plan: Optional[kinematic.Plan] = None,
@@ -351,8 +397,9 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
     search keeps."""
     plan = plan or kinematic.PLAN
     result = Result(rehearsal=None, plan=plan, settings=settings)
+    places = None  # the hand places the search moved (`kinematic.Rehearsal.places`)
     if fingers_from is not None:  # its steps count what finding those fingers took
-        result.fingering, strokes, result.fingers = fingers_of(fingers_from, song, plan)
+        result.fingering, strokes, places, result.fingers = fingers_of(fingers_from, song, plan)
         result.fingerings = {result.fingering: None}
         result.env_steps = result.fingers["from"]["env_steps"]
     else:
@@ -367,14 +414,16 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
                            dtype=np.int64).reshape(-1, 3)
         if settings.finger_passes:
             nearest = min(settings.intensities, key=lambda c: abs(c - 1.0))
-            strokes, result.fingers, steps = search_fingers(envs[nearest], strokes, plan, result.fingering,
-                                                             settings.finger_passes, on_fingers)
+            strokes, places, result.fingers, steps = search_fingers(envs[nearest], strokes, plan, result.fingering,
+                                                                    settings.finger_passes, on_fingers,
+                                                                    place_moves=settings.place_moves)
             result.env_steps += steps
     offsets, leads = [], []
     retimes = settings.max_lead > 0 and settings.iterations > settings.retime_after
     for c in settings.intensities:
         env = envs[c]
-        pianist = kinematic.KinematicPianist(env, plan=plan, fingering=result.fingering, rehearsal=_uncorrected(c, strokes))
+        pianist = kinematic.KinematicPianist(env, plan=plan, fingering=result.fingering,
+                                             rehearsal=_uncorrected(c, strokes, places))
         keys = [tuple(int(x) for x in row) for row in strokes]
         aim = {k: 0.0 for k in keys}
         lead = {k: 0 for k in keys}
@@ -388,7 +437,7 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
             if iteration == settings.retime_after:  # the strike times, from the best velocities so far
                 aim, lead = dict(best[1]), dict(best[2])
             pianist.rehearsal = kinematic.Rehearsal(np.array([c]), strokes, np.array([[aim[k] for k in keys]]),
-                                                    leads=np.array([[lead[k] for k in keys]]))
+                                                    leads=np.array([[lead[k] for k in keys]]), places=places)
             pianist.forget_strikes()
             played = rollout.rollout(env, pianist, seed=0)
             result.env_steps += played.steps
@@ -436,7 +485,8 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
         result.chosen[c] = best[3]
     result.rehearsal = kinematic.Rehearsal(np.array(settings.intensities, dtype=np.float64), strokes,
                                            np.array(offsets, dtype=np.float64),
-                                           leads=np.array(leads, dtype=np.int64) if retimes else None)
+                                           leads=np.array(leads, dtype=np.int64) if retimes else None,
+                                           places=places)
     return result
 
 

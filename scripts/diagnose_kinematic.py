@@ -23,7 +23,7 @@ in contact (MuJoCo contact distance below zero), which stops a hand short of its
 and how often a stroke sounds with its key within 1.5 cm across the keys of its finger's
 planned place on the hand and beyond it (the reach the planned fingering assumes).
 
-    python scripts/diagnose_kinematic.py [--songs twinkle nocturne clair_de_lune] [--fingering auto|labels|ot] [--plan N]
+    python scripts/diagnose_kinematic.py [--songs twinkle nocturne clair_de_lune] [--fingering auto|labels|refingered|ot] [--plan N]
     python scripts/diagnose_kinematic.py --songs nocturne --checkpoint checkpoints/nocturne/kinematic_rehearsed [--intensity 1.5]
 """
 
@@ -196,7 +196,7 @@ def reach_line(reach: collections.Counter) -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--songs", nargs="+", default=list(songs.BUNDLED))
-    parser.add_argument("--fingering", default="auto", choices=("auto", "labels", "ot"))
+    parser.add_argument("--fingering", default="auto", choices=kinematic.FINGERINGS)
     parser.add_argument("--plan", type=int, default=kinematic.PLAN.version, choices=sorted(kinematic.PLANS),
                         help="the controller plan to diagnose (default: the current one)")
     parser.add_argument("--intensity", type=float, default=1.0, help="the intensity command c it plays at (default 1)")

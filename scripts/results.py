@@ -3,9 +3,11 @@
 Every number in RESULTS.md comes from this script; tests/test_results.py re-runs the
 evaluation and checks it reproduces the embedded JSON exactly.
 
-    python scripts/results.py            # writes RESULTS.md
+    python scripts/results.py                      # writes RESULTS.md
+    python scripts/results.py --songs nocturne     # evaluates these songs again, keeps the others' numbers
 """
 
+import argparse
 import json
 import re
 import platform
@@ -62,10 +64,20 @@ def residual_base_rows(song, configs, baseline):
                           trained_on=f"no training (plan {v}, the shipped residual's base)") for v in plans]
 
 
-def collect():
-    data = {"songs": {}, "machine": platform.machine(), "python": platform.python_version(), **hardware.arithmetic_kind()}
+def made_on() -> dict:
+    """The machine kind and Python the numbers are made with (the float kernels differ between them)."""
+    return {"machine": platform.machine(), "python": platform.python_version(), **hardware.arithmetic_kind()}
+
+
+def collect(only=None, kept=None):
+    """Every song's rows and sweeps; with `only`, just those songs are evaluated, the others'
+    numbers are taken from `kept` (RESULTS.md's embedded ones)."""
+    data = {"songs": {}, **made_on()}
     checkpointed = shipped()
     for song_name in sorted(set(checkpointed) | set(songs.BUNDLED)):
+        if only is not None and song_name not in only:
+            data["songs"][song_name] = kept["songs"][song_name]
+            continue
         dirs = checkpointed.get(song_name, [])
         song = songs.load(song_name)
         rows = evaluation.evaluate(song, dirs, taus=C.TAU_TABLE)
@@ -304,7 +316,7 @@ def rehearsal_note(rows, sweeps) -> str:
         return ""
     config = checkpoints.read_config(ROOT / reh["checkpoint"])
     fingering = checkpoints.rehearsed_fingering(config)
-    moved, added = checkpoints.fingers_moved(config), checkpoints.notes_added(config)
+    moved, added, places = checkpoints.fingers_moved(config), checkpoints.notes_added(config), checkpoints.places_moved(config)
     base = "kinematic_refingered" if fingering == "refingered" else "kinematic"
     kin = next((r for r in rows if r["method"] == base), None)
     if kin is None:
@@ -317,10 +329,13 @@ def rehearsal_note(rows, sweeps) -> str:
              else f"; intensity slope {_f(slopes['kinematic'])} -> {_f(slope)}")
     chose = (" It plays refingered (the labels' hands, the fingers planned for this hand), which scored better "
              "uncorrected than the labels, so it is compared with `kinematic_refingered`." if base != "kinematic" else "")
-    found = " and ".join(part for part in (f"moving {moved} of them" if moved else "",
-                                           f"giving {added} that the fingering left out a finger" if added else "") if part)
+    found = ", ".join(part for part in (f"moving {moved} of them" if moved else "",
+                                        f"giving {added} that the fingering left out a finger" if added else "",
+                                        f"moving its hand's place for {places} chord{'s' * (places != 1)}" if places else "")
+                      if part)
     reach = ((config.get("rehearsal") or {}).get("fingers") or {}).get("reach")
     where = "the other fingers of its hand" + ("" if reach is None else f" and those of either hand within {reach * 100:g} cm")
+    where += " and with its hand's place moved" if places else ""
     searched = (f", after playing each note it missed on {where}, {found} where that sounded more "
                 f"(`rehearsal.search_fingers`)" if found else "")
     retimed = checkpoints.strikes_retimed(config)
@@ -363,9 +378,22 @@ def embedded_numbers() -> dict:
     return json.loads(match.group(1))
 
 
-def main() -> None:
-    if "--render-only" in sys.argv[1:]:  # re-render the embedded numbers (after a change of wording)
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--render-only", action="store_true",
+                        help="re-render the embedded numbers (after a change of wording)")
+    parser.add_argument("--songs", nargs="+", choices=sorted(set(shipped()) | set(songs.BUNDLED)),
+                        help="evaluate only these songs again (their checkpoints changed); the others keep "
+                             "RESULTS.md's numbers")
+    args = parser.parse_args(argv)
+    if args.render_only:
         data = embedded_numbers()
+    elif args.songs:
+        kept = embedded_numbers()
+        if {k: v for k, v in kept.items() if k != "songs"} != made_on():
+            raise SystemExit("RESULTS.md's numbers were made on another machine kind or Python: run "
+                             "python scripts/results.py without --songs")
+        data = collect(only=set(args.songs), kept=kept)
     else:
         data = collect()
     atomic_write_bytes(ROOT / "RESULTS.md", render(data).encode())

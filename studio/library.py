@@ -292,6 +292,8 @@ class Library:
         refingered += f", {moved} note{'s' * (moved != 1)} moved to other fingers" if moved else ""
         added = checkpoints.notes_added(config)
         refingered += f", {added} note{'s' * (added != 1)} the fingering left out played" if added else ""
+        places = checkpoints.places_moved(config)
+        refingered += f", {places} hand place{'s' * (places != 1)} moved" if places else ""
         retimed = checkpoints.strikes_retimed(config)
         refingered += f", {retimed} strike{'s' * (retimed != 1)} moved in time" if retimed else ""
         what = (f"the kinematic pianist, rehearsed{refingered} ({config['steps']:,} simulated steps)" if config.get("rehearsal")

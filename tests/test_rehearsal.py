@@ -58,11 +58,18 @@ def test_the_search_tries_a_note_on_its_hand_and_on_the_fingers_within_reach():
     env = CantabileEnv(songs.load("twinkle"), TaskConfig(intensity=1.0), seed=0)
     env.reset(seed=0)
     pianist = kinematic.KinematicPianist(env)
+    some_busy = False
     for s in pianist.strokes:
         black = pianist.key_is_black[s.key]
         tried = rehearsal.candidate_fingers(pianist, s.onset, s.key, s.finger)
         hand = range(5 * (s.finger // 5), 5 * (s.finger // 5) + 5)
-        assert set(hand) - {s.finger} - ({hand[0]} if black else set()) <= set(tried)
+        # a finger that plays another key while this note sounds is never tried (a step's
+        # overlap is a finger letting go early to strike the next note)
+        lead = pianist.plan.release_lead
+        busy = {o.finger for o in pianist.strokes if o is not s and o.onset < s.release - lead and s.onset < o.release - lead}
+        some_busy |= bool(busy & set(hand))
+        assert not busy & set(tried)
+        assert set(hand) - {s.finger} - busy - ({hand[0]} if black else set()) <= set(tried)
         assert s.finger not in tried and not any(f % 5 == 0 and black for f in tried)
         for f in set(tried) - set(hand):  # the other hand's: within reach at the onset
             place = pianist.press_offsets[f, 1] + pianist.hand_shift(f, s.onset)
@@ -70,6 +77,32 @@ def test_the_search_tries_a_note_on_its_hand_and_on_the_fingers_within_reach():
         # a note the fingering left out is tried only on fingers within reach, of either hand
         assert set(rehearsal.candidate_fingers(pianist, s.onset, s.key, None)) <= set(tried) | {s.finger}
     assert any(set(rehearsal.candidate_fingers(pianist, s.onset, s.key, None)) for s in pianist.strokes)
+    assert some_busy  # twinkle's left hand holds keys under the right hand's notes: the rule is exercised
+
+
+def test_a_rehearsed_hand_place_moves_its_chord_and_no_other():
+    """`Rehearsal.places` moves a hand's place for one chord by its metres across the keys
+    (the hand's shift, where its fingers press), and leaves the hand's other chords where
+    the plan puts them."""
+    env = CantabileEnv(songs.load("twinkle"), TaskConfig(intensity=1.0), seed=0)
+    env.reset(seed=0)
+    plain = kinematic.KinematicPianist(env)
+    onsets = sorted({s.onset for s in plain.strokes if s.finger < 5})
+    onset = onsets[len(onsets) // 2]
+    table = np.array([(s.finger, s.onset, s.key) for s in plain.strokes])
+    moved = kinematic.Rehearsal(np.array([1.0]), table, np.zeros((1, len(table))), places=np.array([[0, onset, 0.01]]))
+    assert moved.place(0, onset) == 0.01 and moved.place(1, onset) == 0.0 and moved.place(0, onset + 1) == 0.0
+    env.reset(seed=0)
+    pianist = kinematic.KinematicPianist(env, rehearsal=moved)
+    assert pianist.hand_shift(0, onset) - plain.hand_shift(0, onset) == pytest.approx(0.01)
+    assert pianist.finger_place(2, onset) - plain.finger_place(2, onset) == pytest.approx(0.01)
+    assert np.array_equal(pianist.forearm_plan[1], plain.forearm_plan[1])  # the other hand stays
+    differs = np.flatnonzero(np.abs(pianist.forearm_plan[0, :, 0] - plain.forearm_plan[0, :, 0]) > 1e-9)
+    before, after = onsets[onsets.index(onset) - 1], onsets[onsets.index(onset) + 1]
+    assert before < differs.min() and differs.max() < after  # only while it goes to, holds and leaves that chord
+    for bad in (np.array([[2, onset, 0.01]]), np.array([0, onset, 0.01])):
+        with pytest.raises(ValueError, match="places must be rows of"):
+            kinematic.Rehearsal(np.array([1.0]), table, np.zeros((1, len(table))), places=bad)
 
 
 def test_a_rehearsed_lead_starts_a_strike_that_many_steps_early_and_it_sounds_then():
@@ -129,6 +162,10 @@ def test_settings_refuse_what_cannot_be_rehearsed():
         rehearsal.Settings(retime_after=0)
     with pytest.raises(ValueError, match="retime_softest must be above 0"):
         rehearsal.Settings(retime_softest=0)
+    for moves in ((0.0,), (0.06,), (-0.01, -0.2)):
+        with pytest.raises(ValueError, match="place_moves must each be non-zero and at most 0.05 m"):
+            rehearsal.Settings(place_moves=moves)
+    assert rehearsal.Settings(place_moves=()).place_moves == ()
 
 
 @pytest.fixture(scope="module")
@@ -266,33 +303,45 @@ def test_a_residual_learns_on_a_rehearsal_and_carries_its_corrections(rehearsed,
 
 @pytest.mark.slow
 def test_a_search_for_fingers_keeps_what_sounds_more_and_the_rehearsal_replays_it(tmp_path):
-    """Twinkle rehearsed at c = 1 with one pass of the search for fingers, then one
-    performance: each finger the search changed raised Note F1 + Onset F1, never puts a
-    thumb on a black key, and the checkpoint plays the notes with those fingers."""
+    """Twinkle rehearsed at c = 1 with one pass of the search for fingers and hand places,
+    then one performance: each change the search kept raised Note F1 + Onset F1, never puts
+    a thumb on a black key, and the checkpoint plays the notes with those fingers, the
+    hands at those places."""
     song = songs.load("twinkle")
     result = rehearsal.rehearse(song, rehearsal.Settings(iterations=1, intensities=(1.0,), finger_passes=1))
     search = result.fingers
     changed = search["changed"]
     assert search["intensity"] == 1.0 and search["passes"] == 1
-    # Measured (plan 7): the labels score 1.672 uncorrected; three changes raise it to 1.797 (the last in the 21st performance).
+    # Measured (plan 8): the labels score 1.672 uncorrected; two fingers and three places raise it to 1.796 (38 performances).
     assert changed and search["score_after"] > search["score_before"]
     assert [c["score"] for c in changed] == sorted(c["score"] for c in changed) and changed[-1]["score"] == search["score_after"]
     labelled = {(s.onset, s.key): s.finger for s in kinematic.strokes_from_labels(
         CantabileEnv(song, TaskConfig(intensity=1.0), seed=0).task.targets)}
     fingers = {(int(o), int(k)): int(f) for f, o, k in result.rehearsal.strokes}
     moved = {note for note in fingers if fingers[note] != labelled[note]}
-    assert moved == {(c["onset"], c["key"]) for c in changed}
-    for c in changed:
+    refingered = [c for c in changed if "to" in c]
+    placed = [c for c in changed if "place" in c]
+    assert refingered and placed and len(refingered) + len(placed) == len(changed)
+    assert moved == {(c["onset"], c["key"]) for c in refingered}
+    for c in refingered:
         assert labelled[(c["onset"], c["key"])] == c["from"] and fingers[(c["onset"], c["key"])] == c["to"]
         assert c["to"] != c["from"]  # which fingers it tries: test_the_search_tries_a_note_on_its_hand_...
+    # each place kept is its chord's last move, a sum of the settings' moves, and the hand is the note's
+    last = {(c["hand"], c["onset"]): c["place"] for c in placed}
+    assert {(int(h), int(o)): d for h, o, d in result.rehearsal.places} == pytest.approx(last)
+    assert all(fingers[(c["onset"], c["key"])] // 5 == c["hand"] for c in placed)
     # The one performance at c = 1 is uncorrected, on the fingers the search kept: its score.
     (performance,) = result.history
     assert performance["note_f1"] + performance["onset_f1"] == pytest.approx(search["score_after"], abs=1e-4)
     directory = rehearsal.save(tmp_path / "twinkle", song, result)
     assert checkpoints.read_config(directory)["rehearsal"]["fingers"] == search
+    assert checkpoints.places_moved(checkpoints.read_config(directory)) == len(last)
     env, policy = rollout.build_policy(directory, song, 1.0)
     assert {(s.onset, s.key): s.finger for s in policy.strokes} == fingers
-    assert not any(c["to"] % 5 == 0 and policy.key_is_black[c["key"]] for c in changed)  # no thumb on a black key
+    assert np.array_equal(policy.rehearsal.places, result.rehearsal.places)
+    _, strokes, places, _ = rehearsal.fingers_of(directory, song)  # a rehearsal again on them takes the places too
+    assert np.array_equal(strokes, result.rehearsal.strokes) and np.array_equal(places, result.rehearsal.places)
+    assert not any(c["to"] % 5 == 0 and policy.key_is_black[c["key"]] for c in refingered)  # no thumb on a black key
     scores = rollout.rollout(env, policy).metrics(with_audio=False)
     assert (scores["note_f1"], scores["onset_f1"]) == (performance["note_f1"], performance["onset_f1"])
 
@@ -329,7 +378,10 @@ def test_a_rehearsal_again_with_an_earlier_ones_fingers_plays_them_and_refuses_a
     assert "not 'nocturne'" in capsys.readouterr().err
     assert cli_main(["rehearse", "--song", "twinkle", "--fingers-from", str(directory), "--finger-passes", "1",
                      "--out", str(out)]) == 2
-    assert "give neither --fingering nor --finger-passes" in capsys.readouterr().err
+    assert "give none of --fingering, --finger-passes and --place-moves" in capsys.readouterr().err
+    assert cli_main(["rehearse", "--song", "twinkle", "--fingers-from", str(directory), "--place-moves",
+                     "--out", str(out)]) == 2
+    assert "give none of" in capsys.readouterr().err
     assert cli_main(["rehearse", "--song", "twinkle", "--fingers-from", str(tmp_path), "--out", str(out)]) == 2
     assert "cannot take fingers from" in capsys.readouterr().err
     assert not out.exists()
@@ -344,6 +396,8 @@ def test_cli_rehearse_names_bad_intensities(capsys, tmp_path):
     assert "finger_passes must be at least 0" in capsys.readouterr().err
     assert cli_main(["rehearse", "--song", "twinkle", "--max-lead", "3", "--out", str(tmp_path)]) == 2
     assert "max_lead must be from 0 to 2 steps" in capsys.readouterr().err
+    assert cli_main(["rehearse", "--song", "twinkle", "--place-moves", "0.1", "--out", str(tmp_path)]) == 2
+    assert "place_moves must each be non-zero" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
 
 

@@ -70,6 +70,9 @@ def add_commands(sub) -> None:
     p.add_argument("--retime-softest", type=float, default=None,
                    help="a strike moved in time that sounds this far below g_cmd (MIDI velocity) goes back, and its "
                         "performance is not kept (default 16, rehearsal.Settings; 127: never)")
+    p.add_argument("--place-moves", type=float, nargs="*", default=None, metavar="M",
+                   help="metres the search also moves a missed note's chord's hand place by, one trial each "
+                        "(default -0.02 -0.01 0.01 0.02, rehearsal.Settings; none given: the places stay the plan's)")
     p.add_argument("--quiet", action="store_true", help="do not print a line per performance")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=cmd_rehearse)
@@ -125,6 +128,7 @@ def cmd_rehearse(args) -> int:
         given = {"iterations": args.iterations, "tolerance": args.tolerance, "finger_passes": args.finger_passes,
                  "max_lead": args.max_lead, "retime_after": args.retime_after,
                  "retime_softest": args.retime_softest,
+                 "place_moves": tuple(args.place_moves) if args.place_moves is not None else None,
                  "intensities": tuple(args.intensities) if args.intensities else None}
         settings = rehearsal.Settings(**{k: v for k, v in given.items() if v is not None})
     except ValueError as error:
@@ -139,14 +143,19 @@ def cmd_rehearse(args) -> int:
                                          if row["retimed"] else ""), flush=True)
 
     def moved(change):
-        if not args.quiet:
+        if args.quiet:
+            return
+        if "place" in change:
+            what = (f"the {('right', 'left')[change['hand']]} hand's place for key {change['key']} at step "
+                    f"{change['onset']} moved {change['place'] * 100:+.0f} cm")
+        else:
             was = "left out by the fingering" if change["from"] is None else f"from finger {change['from']}"
-            print(f"fingers: key {change['key']} at step {change['onset']} {was} to finger "
-                  f"{change['to']}: Note F1 + Onset F1 {change['score']:.3f} ({change['performances']} performances)", flush=True)
+            what = f"key {change['key']} at step {change['onset']} {was} to finger {change['to']}"
+        print(f"fingers: {what}: Note F1 + Onset F1 {change['score']:.3f} ({change['performances']} performances)", flush=True)
 
-    if args.fingers_from is not None and (args.fingering != "auto" or args.finger_passes):
-        raise UsageError("--fingers-from takes the earlier rehearsal's fingering and fingers: give neither "
-                         "--fingering nor --finger-passes with it")
+    if args.fingers_from is not None and (args.fingering != "auto" or args.finger_passes or args.place_moves is not None):
+        raise UsageError("--fingers-from takes the earlier rehearsal's fingering, fingers and hand places: give "
+                         "none of --fingering, --finger-passes and --place-moves with it")
     if args.fingers_from is not None:
         try:
             rehearsal.fingers_of(args.fingers_from, song)  # refused before any performance
