@@ -289,6 +289,8 @@ class Rehearsal:
             raise ValueError(f"a rehearsal's places must be rows of (hand 0 or 1, onset, metres); got shape {np.shape(self.places)}")
         object.__setattr__(self, "_index", {tuple(int(x) for x in row): i for i, row in enumerate(self.strokes)})
         object.__setattr__(self, "_finger", {(onset, key): finger for finger, onset, key in self._index})
+        object.__setattr__(self, "_place", {} if self.places is None else
+                           {(int(h), int(o)): float(d) for h, o, d in self.places})
 
     def offset(self, stroke: "Stroke", intensity: float) -> float:
         i = self._index.get((stroke.finger, stroke.onset, stroke.key))
@@ -298,10 +300,7 @@ class Rehearsal:
 
     def place(self, hand: int, onset: int) -> float:
         """How far (m, along the hand's shift) the hand's place for its chord at `onset` moves."""
-        if self.places is None:
-            return 0.0
-        rows = [float(d) for h, o, d in self.places if int(h) == hand and int(o) == onset]
-        return rows[0] if rows else 0.0
+        return self._place.get((hand, onset), 0.0)
 
     def lead(self, stroke: "Stroke", intensity: float) -> int:
         """Steps before its written onset that the stroke's strike starts, at the rehearsed
