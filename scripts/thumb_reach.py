@@ -7,7 +7,20 @@ front at +0.015) the lowest the thumb's tip site gets relative to the black keys
 with the joints that get it there. Force: each thumb servo's stiffness and range, and the
 torque the key spring needs at the bottom of a black key's travel.
 
-    python scripts/thumb_reach.py [--ty 0.035 0.045 0.06] [--points 7]
+Press: the simulator itself, not the kinematics alone. The right hand is put with its
+thumb's place over a black key and driven for 2 s by the pianist's own IK (`HandIK.step`)
+toward a thumb target `--depth` below the key's top, the other fingers resting 2 cm
+above the keys, or pressing the keys named beside it; each case reports the
+fraction of the key's travel reached at 0.5, 1 and 2 s, and the share of the last second
+the key was pressed (the piano's own activation, within 0.5 deg of the bottom). The cases:
+the plan's weights (thumb as any finger, posture 0.03, forearm_ty 0.035); the hand at its
+slide's far end with the thumb weighed `--thumb-weight` and the posture `--posture`; that,
+beside the index on the white key nearest its place; beside the middle finger on the
+black key nearest its place; beside the index and the ring finger on white keys; and
+each of those with the fingers coming down one step after the thumb and `--iterations`
+IK steps per control step (4 otherwise).
+
+    python scripts/thumb_reach.py [--ty 0.035 0.045 0.06] [--points 7] [--press-keys 49 54 61]
 """
 
 import argparse
@@ -17,7 +30,7 @@ import sys
 import mujoco
 import numpy as np
 
-from cantabile_core import kinematic, rollout, songs
+from cantabile_core import constants as C, kinematic, rollout, songs
 
 JOINTS = ("WRJ1", "WRJ2", "THJ4", "THJ3", "THJ2")
 BANDS = ((-0.045, -0.015), (-0.015, 0.0), (0.0, 0.015))  # m, world x along a black key
@@ -27,7 +40,18 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--ty", type=float, nargs="+", default=[0.035, 0.045, 0.06])
     parser.add_argument("--points", type=int, default=7)
+    parser.add_argument("--press-keys", type=int, nargs="*", default=[49, 54, 61],
+                        help="black keys the right thumb is pressed on in the simulator (none: skip it)")
+    parser.add_argument("--depth", type=float, default=0.03, help="m below the key top the thumb is aimed")
+    parser.add_argument("--thumb-weight", type=float, default=3.0)
+    parser.add_argument("--posture", type=float, default=0.01)
+    parser.add_argument("--iterations", type=int, default=10, help="IK steps per control step when the fingers lag the thumb")
     args = parser.parse_args(argv)
+    if args.iterations < 1:
+        parser.error(f"--iterations {args.iterations}: at least 1")
+    bad = [k for k in args.press_keys if not 0 <= k < 88]
+    if bad:
+        parser.error(f"--press-keys {bad}: keys are 0-87")
     env, _ = rollout.build_policy("zero", songs.load("twinkle"))
     env.reset()
     pianist = kinematic.KinematicPianist(env)
@@ -72,7 +96,97 @@ def main(argv=None) -> int:
     spring_ref = float(m.qpos_spring[m.jnt_qposadr[joint]])
     print(f"a black key's spring: {stiffness:.1f} N m/rad over {np.degrees(travel):.2f} deg of travel "
           f"(rest at {np.degrees(spring_ref):+.1f} deg): {stiffness * (travel - spring_ref):.3f} N m to hold it at the bottom")
+    white = [k for k in args.press_keys if not pianist.key_is_black[k]]
+    if white:
+        raise SystemExit(f"--press-keys {white}: not black keys")
+    if args.press_keys:
+        plan = pianist.plan
+        print(f"the right thumb pressed on a black key in the simulator, aimed {args.depth * 100:.1f} cm below its top "
+              f"(fraction of travel at 0.5 / 1 / 2 s, share of the last second pressed):")
+        w, pw, n = args.thumb_weight, args.posture, args.iterations
+        index, middle_black, index_ring = ((1, False),), ((2, True),), ((1, False), (3, False))
+        cases = [("plan's weights, forearm_ty 0.035", plan.forearm_ty_thumb, plan.role_weights["press"][1], plan.posture_weight, (), 0, 4),
+                 (f"forearm_ty 0.06, thumb weight {w:g}, posture {pw:g}", 0.06, w, pw, (), 0, 4),
+                 ("  and the index on a white key", 0.06, w, pw, index, 0, 4),
+                 (f"  and the index on a white key one step after the thumb, {n} IK iterations", 0.06, w, pw, index, 1, n),
+                 ("  and the middle finger on a black key", 0.06, w, pw, middle_black, 0, 4),
+                 (f"  and the middle finger on a black key one step after, {n} IK iterations", 0.06, w, pw, middle_black, 1, n),
+                 ("  and the index and the ring finger on white keys", 0.06, w, pw, index_ring, 0, 4),
+                 (f"  and the index and the ring finger one step after, {n} IK iterations", 0.06, w, pw, index_ring, 1, n)]
+        for key in args.press_keys:
+            for label, ty, weight, posture, fingers, lag, iterations in cases:
+                fractions, pressed, others = press(songs.load("twinkle"), key, ty, weight, posture, args.depth, fingers,
+                                                   lag=lag, iterations=iterations)
+                beside = ", ".join(f"{k} {f:.2f}" for k, f in others)
+                print(f"  key {key}, {label}: " + " / ".join(f"{f:.2f}" for f in fractions)
+                      + f", pressed {pressed:.0%}" + (f" (beside: {beside})" if beside else ""))
     return 0
+
+
+def press(song, key: int, ty: float, thumb_weight: float, posture_weight: float, depth: float,
+          fingers=(), seconds: float = 2.0, lag: int = 0, iterations: int = 4):
+    """Drives the right thumb onto black `key` (module docstring, Press): returns the
+    fractions of travel at 0.5, 1 and 2 s, the share of the last second it was pressed,
+    and for each (finger, black) in `fingers` (on the white or black key nearest its
+    place) its key and the fraction of that key's travel at the end. The fingers come down
+    `lag` steps after the thumb; `iterations` IK steps are taken per control step."""
+    env, _ = rollout.build_policy("zero", song)
+    env.reset()
+    pianist = kinematic.KinematicPianist(env)
+    physics, model, data = env.physics, pianist.model, pianist._data
+    ik, left = pianist.ik
+    shift = pianist.key_points[key, 1] - pianist.press_offsets[0, 1]
+    tx = pianist.rest_tx[0] + pianist.tx_sign[0] * shift
+    beside = []
+    for finger, black in fingers:  # the nearest key of that colour to the finger's place
+        place = pianist.press_offsets[finger, 1] + shift
+        keys = np.flatnonzero(pianist.key_is_black == black)
+        keys = keys[keys != key]
+        beside.append((finger, int(keys[np.argmin(np.abs(pianist.key_points[keys, 1] - place))])))
+    joints = env.task.piano.joints
+    travel = lambda k: float(physics.model.jnt_range[physics.bind(joints[k]).element_id][1])
+    solution = pianist._nominal[0].copy()
+    steps, approach = int(round(seconds / C.CONTROL_TIMESTEP)), 10
+    fractions, pressed = [], []
+    for t in range(approach + steps):
+        down = t >= approach
+        data.qpos[:] = physics.data.qpos
+        q = solution.copy()
+        q[ik.forearm_tx], q[ik.forearm_ty] = tx, ty
+        ik.set(data.qpos, q)
+        targets, weights = np.zeros((5, 3)), np.zeros((5, 3))
+        for f in range(5):
+            targets[f] = [pianist.plan.rest_x, pianist.rest_tips[f, 1] + shift, pianist.keys_top + 0.02]
+            weights[f] = pianist.plan.role_weights["rest"]
+        targets[0] = pianist.press_point(0, key)
+        targets[0, 2] = pianist.key_tops[key] + (-depth if down else 0.01)
+        weights[0] = thumb_weight
+        for f, k in beside:
+            targets[f] = pianist.press_point(f, k)
+            targets[f, 2] = pianist.key_tops[k] + (-pianist.plan.strike_depth if t >= approach + lag else 0.01)
+            weights[f] = pianist.plan.role_weights["press"]
+        posture = pianist._nominal[0].copy()
+        posture[[ik.forearm_tx, ik.forearm_ty]] = tx, ty
+        posture_weights = np.full(ik.n, posture_weight)
+        posture_weights[[ik.forearm_tx, ik.forearm_ty]] = pianist.plan.fixed_weight
+        for _ in range(iterations):
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_comPos(model, data)
+            ik.apply(data.qpos, ik.step(model, data, targets, weights, posture, posture_weights))
+        solution = ik.coordinates(data.qpos)
+        actual = ik.coordinates(physics.data.qpos)
+        command = solution + pianist.plan.tracking_boost * (solution - actual)
+        command[[ik.forearm_tx, ik.forearm_ty]] = tx, ty
+        action = np.zeros(env.action_dim)
+        action[ik.action_slice] = command
+        action[left.action_slice] = pianist._nominal[1]
+        env.step(np.clip(action, env.action_low, env.action_high).astype(np.float32))
+        if down:
+            fractions.append(float(physics.bind(joints[key]).qpos[0]) / travel(key))
+            pressed.append(bool(env.task.piano.activation[key]))
+    at = [fractions[int(round(s / C.CONTROL_TIMESTEP)) - 1] for s in (0.5, 1.0, seconds)]
+    last = int(round(1.0 / C.CONTROL_TIMESTEP))
+    return at, float(np.mean(pressed[-last:])), [(k, float(physics.bind(joints[k]).qpos[0]) / travel(k)) for _, k in beside]
 
 
 if __name__ == "__main__":

@@ -287,10 +287,31 @@ def test_a_checkpoint_compares_beside_the_plans(capsys, tmp_path):
 def test_the_thumb_reach_report_covers_each_band_of_a_black_key(capsys):
     thumb_reach = script("thumb_reach")
 
-    assert thumb_reach.main(["--points", "3", "--ty", "0.06"]) == 0
+    assert thumb_reach.main(["--points", "3", "--ty", "0.06", "--press-keys"]) == 0
     out = capsys.readouterr().out
     assert out.count("forearm_ty 0.060, x in") == len(thumb_reach.BANDS)
     assert "THJ3: kp 0.5 N m/rad" in out and "to hold it at the bottom" in out
+    assert "pressed on a black key in the simulator" not in out  # --press-keys with none skips it
+    for bad, message in ((["--press-keys", "88"], "keys are 0-87"), (["--iterations", "0"], "at least 1")):
+        with pytest.raises(SystemExit):
+            thumb_reach.main(bad)
+        assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit, match=r"\[53\]: not black keys"):
+        thumb_reach.main(["--points", "2", "--ty", "0.06", "--press-keys", "53"])
+
+
+def test_the_thumb_holds_a_black_key_down_only_from_the_slides_far_end_and_weighed_above_the_posture():
+    """The press test (scripts/thumb_reach.py) in the simulator: with the plan's weights the
+    right thumb never moves black key 54; with the hand at forearm_ty 0.06, the thumb's
+    target weighed 3 and the posture 0.01, it holds the key down through the last second."""
+    thumb_reach = script("thumb_reach")
+    song = songs.load("twinkle")
+    plan = kinematic.PLAN
+    fractions, pressed, _ = thumb_reach.press(song, 54, plan.forearm_ty_thumb, plan.role_weights["press"][1],
+                                              plan.posture_weight, 0.03)
+    assert max(fractions) < 0.2 and pressed == 0.0
+    fractions, pressed, _ = thumb_reach.press(song, 54, 0.06, 3.0, 0.01, 0.03)
+    assert min(fractions) > 0.9 and pressed == 1.0
 
 
 @pytest.mark.slow
