@@ -105,7 +105,7 @@ def main(argv=None) -> int:
               f"(fraction of travel at 0.5 / 1 / 2 s, share of the last second pressed):")
         w, pw, n = args.thumb_weight, args.posture, args.iterations
         index, middle_black, index_ring = ((1, False),), ((2, True),), ((1, False), (3, False))
-        cases = [("plan's weights, forearm_ty 0.035", plan.forearm_ty_thumb, plan.role_weights["press"][1], plan.posture_weight, (), 0, 4),
+        cases = [("plan's weights, forearm_ty 0.035", plan.forearm_ty_thumb, plan.role_weights["press"], plan.posture_weight, (), 0, 4),
                  (f"forearm_ty 0.06, thumb weight {w:g}, posture {pw:g}", 0.06, w, pw, (), 0, 4),
                  ("  and the index on a white key", 0.06, w, pw, index, 0, 4),
                  (f"  and the index on a white key one step after the thumb, {n} IK iterations", 0.06, w, pw, index, 1, n),
@@ -123,17 +123,20 @@ def main(argv=None) -> int:
     return 0
 
 
-def press(song, key: int, ty: float, thumb_weight: float, posture_weight: float, depth: float,
+def press(song, key: int, ty: float, thumb_weight, posture_weight: float, depth: float,
           fingers=(), seconds: float = 2.0, lag: int = 0, iterations: int = 4):
     """Drives the right thumb onto black `key` (module docstring, Press): returns the
     fractions of travel at 0.5, 1 and 2 s, the share of the last second it was pressed,
     and for each (finger, black) in `fingers` (on the white or black key nearest its
     place) its key and the fraction of that key's travel at the end. The fingers come down
-    `lag` steps after the thumb; `iterations` IK steps are taken per control step."""
+    `lag` steps after the thumb; `iterations` IK steps are taken per control step, and
+    every joint is commanded with the plan's `tracking_boost`. `thumb_weight`: the IK
+    weight on the thumb's target, one for all three axes or (x, y, z)."""
     env, _ = rollout.build_policy("zero", song)
     env.reset()
     pianist = kinematic.KinematicPianist(env)
-    physics, model, data = env.physics, pianist.model, pianist._data
+    physics, model = env.physics, pianist.model
+    data = mujoco.MjData(model)
     ik, left = pianist.ik
     shift = pianist.key_points[key, 1] - pianist.press_offsets[0, 1]
     tx = pianist.rest_tx[0] + pianist.tx_sign[0] * shift

@@ -307,7 +307,7 @@ def test_the_thumb_holds_a_black_key_down_only_from_the_slides_far_end_and_weigh
     thumb_reach = script("thumb_reach")
     song = songs.load("twinkle")
     plan = kinematic.PLAN
-    fractions, pressed, _ = thumb_reach.press(song, 54, plan.forearm_ty_thumb, plan.role_weights["press"][1],
+    fractions, pressed, _ = thumb_reach.press(song, 54, plan.forearm_ty_thumb, plan.role_weights["press"],
                                               plan.posture_weight, 0.03)
     assert max(fractions) < 0.2 and pressed == 0.0
     fractions, pressed, _ = thumb_reach.press(song, 54, 0.06, 3.0, 0.01, 0.03)
