@@ -11,9 +11,10 @@ the written onset:
   keys from its key;
 * `other`: in place and over the key, and still not sounded in time (depth, speed).
 
-Then Note F1's losses in frames (steps x keys): each written note's frames its key was not
-down, by where in the note (never down, late, an early release, let go in between), and the
-frames a key was down that no note asks for. Then every sounded onset that matches no written one, by cause: a re-strike of a key
+Then Note F1's losses in frames (steps x keys): the frames of the notes the fingering
+leaves out, each played note's frames its key was not down, by where in the note (never
+down, and of those a thumb's on a black key; late; an early release; let go in between),
+and the frames a key was down that no note asks for. Then every sounded onset that matches no written one, by cause: a re-strike of a key
 while it is held (split into keys that crept back over the threshold, sensed at velocity
 5 or less, and keys struck again), a key struck by a finger that is striking or holding
 its own (a neighbour hit), or by a finger at rest. Then how loud the strokes sounded in their step
@@ -44,8 +45,10 @@ REACH = kinematic.PLAN.finger_reach  # m: the planned fingering's reach, whose h
 # pressed threshold (0.5 deg from the bottom) and sank back: the finger holding it pushes
 # with about the key spring's force at the bottom, not a new strike.
 CREEP_VELOCITY = 5
-FRAME_CAUSES = ("a note never down", "before it went down (late)", "after it came up (early release)",
-                "in between (let go and struck again)", "unwritten (a key down that no note asks for)")
+FRAME_CAUSES = ("a note the fingering left out", "a note never down", "before it went down (late)",
+                "after it came up (early release)", "in between (let go and struck again)",
+                "unwritten (a key down that no note asks for)")
+THUMB_ON_BLACK = "  of the notes never down, a thumb's on a black key"
 
 
 def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] = None,
@@ -131,28 +134,37 @@ def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] 
         extra["neighbour of a striking or holding finger" if busy else "a resting finger"] += 1
     return {"song": name, "fingering": pianist.fingering_mode, "metrics": metrics, "notes": notes,
             "extra": extra, "loudness": loudness, "intensity": intensity,
-            "frames": lost_frames(pianist.strokes, env.task.targets.active, result.key_states),
+            "frames": lost_frames(pianist.strokes, env.task.targets.active, result.key_states, pianist.key_is_black),
             "contact_steps": int(np.sum(contact)), "steps": len(contact),
             "strokes": len(pianist.strokes), "reach": reach, "written": len(kinematic.note_runs(env.task.targets.active))}
 
 
-def lost_frames(strokes, written: np.ndarray, down: np.ndarray) -> collections.Counter:
-    """Note F1's losses, in frames (steps x keys): each stroke's written frames its key was
-    not down, by where in the note (a note never down, before it first went down, after
-    it last came up, in between), and the frames a key was down that no note asks for."""
+def lost_frames(strokes, written: np.ndarray, down: np.ndarray,
+                key_is_black: Optional[np.ndarray] = None) -> collections.Counter:
+    """Note F1's losses, in frames (steps x keys): the written frames no stroke plays (the
+    notes the fingering leaves out), each stroke's written frames its key was not down, by
+    where in the note (a note never down, before it first went down, after it last came
+    up, in between), and the frames a key was down that no note asks for. With
+    `key_is_black`, also the frames of the notes never down that a thumb was given on a
+    black key (`THUMB_ON_BLACK`, a part of those never down)."""
     written, down = np.asarray(written[: len(down)], bool), np.asarray(down, bool)
     lost = collections.Counter({"written": int(written.sum()), "down": int((written & down).sum()),
-                                **{cause: 0 for cause in FRAME_CAUSES}})
+                                **{cause: 0 for cause in FRAME_CAUSES}, THUMB_ON_BLACK: 0})
+    played = np.zeros_like(written)
     for s in strokes:
+        played[s.onset : s.release, s.key] = True
         held = down[s.onset : s.release, s.key]
         if not held.any():
-            lost[FRAME_CAUSES[0]] += len(held)
+            lost[FRAME_CAUSES[1]] += len(held)
+            if key_is_black is not None and s.finger % 5 == 0 and key_is_black[s.key]:
+                lost[THUMB_ON_BLACK] += len(held)
             continue
         first, last = int(np.argmax(held)), len(held) - int(np.argmax(held[::-1]))
-        lost[FRAME_CAUSES[1]] += first
-        lost[FRAME_CAUSES[2]] += len(held) - last
-        lost[FRAME_CAUSES[3]] += int((~held[first:last]).sum())
-    lost[FRAME_CAUSES[4]] = int((down & ~written).sum())
+        lost[FRAME_CAUSES[2]] += first
+        lost[FRAME_CAUSES[3]] += len(held) - last
+        lost[FRAME_CAUSES[4]] += int((~held[first:last]).sum())
+    lost[FRAME_CAUSES[0]] = int((written & ~played).sum())
+    lost[FRAME_CAUSES[5]] = int((down & ~written).sum())
     return lost
 
 
@@ -171,6 +183,8 @@ def report(d: Dict[str, object]) -> str:
     lines.append(f"frames (steps x keys) written {frames['written']}, down {frames['down']}; lost:")
     for cause in FRAME_CAUSES:
         lines.append(f"  {cause:62s} {frames[cause]}")
+        if cause == FRAME_CAUSES[1]:
+            lines.append(f"  {THUMB_ON_BLACK:62s} {frames[THUMB_ON_BLACK]}")
     parts = []
     for black, name in ((False, "white"), (True, "black")):
         pairs = np.array(d["loudness"][black]).reshape(-1, 2)

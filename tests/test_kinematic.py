@@ -246,7 +246,24 @@ def test_the_failure_breakdown_accounts_for_every_note():
     assert len(d["loudness"][False]) == d["metrics"]["matched_onsets"] and not d["loudness"][True]
     assert "black keys none" in diagnose_kinematic.report(d)
     frames = d["frames"]  # every written frame is down or lost to one cause
-    assert frames["down"] + sum(frames[c] for c in diagnose_kinematic.FRAME_CAUSES[:4]) == frames["written"] == 295
+    assert frames["down"] + sum(frames[c] for c in diagnose_kinematic.FRAME_CAUSES[:5]) == frames["written"] == 295
+
+
+def test_the_frame_losses_count_the_notes_left_out_and_a_thumbs_black_keys():
+    """`lost_frames` on a made-up performance of three notes: one the fingering left out,
+    one a thumb was given on a black key and never pressed, one let go two steps early."""
+    lost_frames = script("diagnose_kinematic").lost_frames
+    written, down = np.zeros((10, 88), bool), np.zeros((10, 88), bool)
+    written[0:4, 40] = written[2:8, 41] = written[5:10, 44] = True  # keys 41 black, 40 and 44 white
+    down[5:8, 44] = down[9, 60] = True
+    black = np.zeros(88, bool)
+    black[41] = True
+    strokes = [kinematic.Stroke(0, 41, 2, 8, 64), kinematic.Stroke(2, 44, 5, 10, 64)]
+    frames = lost_frames(strokes, written, down, black)
+    causes = script("diagnose_kinematic").FRAME_CAUSES
+    assert [frames[c] for c in causes] == [4, 6, 0, 2, 0, 1]
+    assert frames[script("diagnose_kinematic").THUMB_ON_BLACK] == 6
+    assert frames["down"] + sum(frames[c] for c in causes[:5]) == frames["written"] == 15
 
 
 def test_plans_compare_with_a_setting_changed():
