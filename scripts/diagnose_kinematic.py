@@ -51,6 +51,11 @@ FRAME_CAUSES = ("a note the fingering left out", "a note never down", "before it
 THUMB_ON_BLACK = "  of the notes never down, a thumb's on a black key"
 
 
+def thumb_on_black(stroke, key_is_black: np.ndarray) -> bool:
+    """Whether the stroke gives a black key to a thumb (which this hand's thumb never sounds)."""
+    return stroke.finger % 5 == 0 and bool(key_is_black[stroke.key])
+
+
 def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] = None,
              checkpoint: Optional[Path] = None, intensity: float = 1.0) -> Dict[str, object]:
     """One rollout at `intensity` of the kinematic pianist on `plan`, or of the rehearsal in `checkpoint`."""
@@ -102,7 +107,7 @@ def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] 
             outcome = "missed"
         if offset is not None and abs(offset) <= 2:
             matched.add((stroke.onset + offset, stroke.key))
-        if not (stroke.finger % 5 == 0 and pianist.key_is_black[stroke.key]):
+        if not thumb_on_black(stroke, pianist.key_is_black):
             place = pianist.finger_place(stroke.finger, stroke.onset)
             within = abs(pianist.key_points[stroke.key, 1] - place) <= REACH
             reach[(within, offset is not None and abs(offset) <= 2)] += 1
@@ -110,7 +115,7 @@ def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] 
             notes[(outcome, "")] += 1
             continue
         point = pianist.press_point(stroke.finger, stroke.key)
-        if stroke.finger % 5 == 0 and pianist.key_is_black[stroke.key]:
+        if thumb_on_black(stroke, pianist.key_is_black):
             cause = "thumb on black key"
         elif abs(slides[t, hand] - pianist.forearm_plan[hand, t, 0]) > PLACE_TOLERANCE:
             cause = "hand not in place"
@@ -156,7 +161,7 @@ def lost_frames(strokes, written: np.ndarray, down: np.ndarray,
         held = down[s.onset : s.release, s.key]
         if not held.any():
             lost[FRAME_CAUSES[1]] += len(held)
-            if key_is_black is not None and s.finger % 5 == 0 and key_is_black[s.key]:
+            if key_is_black is not None and thumb_on_black(s, key_is_black):
                 lost[THUMB_ON_BLACK] += len(held)
             continue
         first, last = int(np.argmax(held)), len(held) - int(np.argmax(held[::-1]))

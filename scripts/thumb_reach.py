@@ -52,9 +52,13 @@ def main(argv=None) -> int:
     bad = [k for k in args.press_keys if not 0 <= k < 88]
     if bad:
         parser.error(f"--press-keys {bad}: keys are 0-87")
-    env, _ = rollout.build_policy("zero", songs.load("twinkle"))
+    song = songs.load("twinkle")
+    env, _ = rollout.build_policy("zero", song)
     env.reset()
     pianist = kinematic.KinematicPianist(env)
+    white = [k for k in args.press_keys if not pianist.key_is_black[k]]
+    if white:
+        raise SystemExit(f"--press-keys {white}: not black keys")
     ik, model = pianist.ik[0], pianist.model
     data = mujoco.MjData(model)
     data.qpos[:] = env.physics.data.qpos
@@ -96,9 +100,6 @@ def main(argv=None) -> int:
     spring_ref = float(m.qpos_spring[m.jnt_qposadr[joint]])
     print(f"a black key's spring: {stiffness:.1f} N m/rad over {np.degrees(travel):.2f} deg of travel "
           f"(rest at {np.degrees(spring_ref):+.1f} deg): {stiffness * (travel - spring_ref):.3f} N m to hold it at the bottom")
-    white = [k for k in args.press_keys if not pianist.key_is_black[k]]
-    if white:
-        raise SystemExit(f"--press-keys {white}: not black keys")
     if args.press_keys:
         plan = pianist.plan
         print(f"the right thumb pressed on a black key in the simulator, aimed {args.depth * 100:.1f} cm below its top "
@@ -115,7 +116,7 @@ def main(argv=None) -> int:
                  (f"  and the index and the ring finger one step after, {n} IK iterations", 0.06, w, pw, index_ring, 1, n)]
         for key in args.press_keys:
             for label, ty, weight, posture, fingers, lag, iterations in cases:
-                fractions, pressed, others = press(songs.load("twinkle"), key, ty, weight, posture, args.depth, fingers,
+                fractions, pressed, others = press(song, key, ty, weight, posture, args.depth, fingers,
                                                    lag=lag, iterations=iterations)
                 beside = ", ".join(f"{k} {f:.2f}" for k, f in others)
                 print(f"  key {key}, {label}: " + " / ".join(f"{f:.2f}" for f in fractions)
@@ -148,6 +149,16 @@ def press(song, key: int, ty: float, thumb_weight, posture_weight: float, depth:
         beside.append((finger, int(keys[np.argmin(np.abs(pianist.key_points[keys, 1] - place))])))
     joints = env.task.piano.joints
     travel = lambda k: float(physics.model.jnt_range[physics.bind(joints[k]).element_id][1])
+    # The fingers at rest 2 cm above the keys; the thumb and the fingers beside it on their keys.
+    targets = np.array([[pianist.plan.rest_x, pianist.rest_tips[f, 1] + shift, pianist.keys_top + 0.02] for f in range(5)])
+    weights = np.tile(np.asarray(pianist.plan.role_weights["rest"], dtype=np.float64), (5, 1))
+    targets[0], weights[0] = pianist.press_point(0, key), thumb_weight
+    for f, k in beside:
+        targets[f], weights[f] = pianist.press_point(f, k), pianist.plan.role_weights["press"]
+    posture = pianist._nominal[0].copy()
+    posture[[ik.forearm_tx, ik.forearm_ty]] = tx, ty
+    posture_weights = np.full(ik.n, posture_weight)
+    posture_weights[[ik.forearm_tx, ik.forearm_ty]] = pianist.plan.fixed_weight
     solution = pianist._nominal[0].copy()
     steps, approach = int(round(seconds / C.CONTROL_TIMESTEP)), 10
     fractions, pressed = [], []
@@ -157,21 +168,9 @@ def press(song, key: int, ty: float, thumb_weight, posture_weight: float, depth:
         q = solution.copy()
         q[ik.forearm_tx], q[ik.forearm_ty] = tx, ty
         ik.set(data.qpos, q)
-        targets, weights = np.zeros((5, 3)), np.zeros((5, 3))
-        for f in range(5):
-            targets[f] = [pianist.plan.rest_x, pianist.rest_tips[f, 1] + shift, pianist.keys_top + 0.02]
-            weights[f] = pianist.plan.role_weights["rest"]
-        targets[0] = pianist.press_point(0, key)
         targets[0, 2] = pianist.key_tops[key] + (-depth if down else 0.01)
-        weights[0] = thumb_weight
         for f, k in beside:
-            targets[f] = pianist.press_point(f, k)
             targets[f, 2] = pianist.key_tops[k] + (-pianist.plan.strike_depth if t >= approach + lag else 0.01)
-            weights[f] = pianist.plan.role_weights["press"]
-        posture = pianist._nominal[0].copy()
-        posture[[ik.forearm_tx, ik.forearm_ty]] = tx, ty
-        posture_weights = np.full(ik.n, posture_weight)
-        posture_weights[[ik.forearm_tx, ik.forearm_ty]] = pianist.plan.fixed_weight
         for _ in range(iterations):
             mujoco.mj_kinematics(model, data)
             mujoco.mj_comPos(model, data)
