@@ -147,6 +147,9 @@ def worker_main(config, worker, base_state, episode, shared, version, lock, allo
             if len(chunk) >= 4 or "episode" in chunk[-1]:
                 out_queue.put(chunk)
                 chunk = []
+        # Stopped: the learner reads no more, so what is still queued is dropped rather than
+        # flushed at exit (a full pipe would block the exit until the learner's join gave up).
+        out_queue.cancel_join_thread()
     except Exception as error:  # report, do not hang the learner
         out_queue.put({"error": f"worker {worker}: {error}\n{traceback.format_exc()}"})
 
