@@ -25,6 +25,7 @@ from cantabile_core import checkpoints, constants as C, evaluation, launch, song
 from cantabile_core.files import atomic_write_bytes
 from cantabile_core.metrics import METRIC_KEYS
 from cantabile_core.protocols import BASE_FRACTION, PROTOCOLS, SWEEP_BASE_OF as BASE_OF, SWEEP_METHODS as METHODS
+from cantabile_core.rl import hardware
 
 
 class SweepError(ValueError):
@@ -54,10 +55,12 @@ class Run:
             return None
         return runs[self.depends_on].out(root) / "base"
 
-    def command(self, root: Path, runs: Dict[str, "Run"], extra: Sequence[str] = ()) -> List[str]:
+    def command(self, root: Path, runs: Dict[str, "Run"], extra: Sequence[str] = (),
+                threads: Optional[int] = None) -> List[str]:
+        """Its `cantabile train` command; `threads`: its learner's (None: the trainer's default)."""
         method = "residual" if self.method in BASE_OF else self.method
         return launch.train_command(self.song, method, self.out(root), steps=self.steps, seed=self.seed,
-                                    base=self.base_checkpoint(root, runs), extra=extra)
+                                    base=self.base_checkpoint(root, runs), threads=threads, extra=extra)
 
 
 def plan(songs: Sequence[str], methods: Sequence[str], seeds: int, protocol: str = "cpu",
@@ -122,8 +125,10 @@ def _report_progress(runs: List[Run], root: Path, state: Dict[str, str], start: 
 
 def run_local(runs: List[Run], root: Path, workers: int = 1, extra: Sequence[str] = (), poll_s: float = 1.0,
               report_every_s: float = 30.0) -> Status:
-    """Runs the plan with at most `workers` training processes at once."""
+    """Runs the plan with at most `workers` training processes at once, each learner on
+    its share of the cores (`hardware.core_share`)."""
     root = Path(root)
+    threads = hardware.core_share(workers) if workers > 1 else None
     _write_plan(root, runs)
     by_id = {r.id: r for r in runs}
     state = {r.id: "done" if is_done(r, root) else "waiting" for r in runs}
@@ -153,7 +158,7 @@ def run_local(runs: List[Run], root: Path, workers: int = 1, extra: Sequence[str
                                                                    or _base_ready(r, root, by_id))]
             for run in ready[: max(workers - len(procs), 0)]:
                 # Same process group as the sweep: killing the sweep's group stops its runs too.
-                procs[run.id] = launch.start(run.command(root, by_id, extra), run.out(root).parent / f"seed{run.seed}.log")
+                procs[run.id] = launch.start(run.command(root, by_id, extra, threads), run.out(root).parent / f"seed{run.seed}.log")
                 attempts[run.id] = attempts.get(run.id, 0) + 1
                 state[run.id] = "running"
             if time.time() - last_report > report_every_s:
@@ -182,7 +187,8 @@ def _base_ready(run: Run, root: Path, by_id: Dict[str, Run]) -> bool:
 def run_ray(runs: List[Run], root: Path, address: Optional[str] = None, cpus_per_run: int = 2, gpus_per_run: float = 0.0,
             extra: Sequence[str] = (), max_retries: int = launch.MAX_ATTEMPTS - 1) -> Status:
     """Submits every run as a Ray task; a residual's task takes its baseline's result as an
-    argument, so Ray schedules it after the baseline finishes."""
+    argument, so Ray schedules it after the baseline finishes. Each learner runs on as many
+    threads as its task declares CPUs."""
     import ray
 
     root = Path(root).resolve()
@@ -196,7 +202,7 @@ def run_ray(runs: List[Run], root: Path, address: Optional[str] = None, cpus_per
         if is_done(run, root):
             return run.id
         out = run.out(root)
-        rc = launch.start(run.command(root, by_id, extra), out.parent / f"seed{run.seed}.log").wait()
+        rc = launch.start(run.command(root, by_id, extra, cpus_per_run), out.parent / f"seed{run.seed}.log").wait()
         if rc != 0 or not is_done(run, root):
             raise RuntimeError(f"{run.id} exited with code {rc}:\n{launch.tail(out.parent / f'seed{run.seed}.log')}")
         return run.id

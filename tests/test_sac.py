@@ -45,7 +45,10 @@ def run_episode(env, learner, deterministic=True):
 def test_sac_learns_point_mass():
     torch.manual_seed(0)
     config = sac.SACConfig(hidden_dim=64, batch_size=128, discount=0.95, warmup_steps=500, critic_layer_norm=True)
-    learner = sac.SACLearner(2, 1, [-1.0], [1.0], config, seed=0)
+    # The learner as the trainer builds it here: bf16 only where the CPU has it (emulated,
+    # an update costs about three times an fp32 one on this small network).
+    options = speed.LearnerOptions(bf16=hardware.native_bf16(torch.device("cpu")))
+    learner = sac.SACLearner(2, 1, [-1.0], [1.0], config, options, seed=0)
     env = PointMass(0)
     eval_env = PointMass(123)
     before = np.mean([run_episode(eval_env, learner) for _ in range(5)])

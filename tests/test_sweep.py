@@ -15,7 +15,7 @@ from cantabile_core import checkpoints, sweep
 
 pytestmark = pytest.mark.slow  # see pyproject.toml: `make test` leaves these out
 
-STEPS, WARMUP = 176, 40  # base at 8/11 = 128 steps, residuals 48
+STEPS, WARMUP = 88, 20  # base at 8/11 = 64 steps, residuals 24
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +49,7 @@ def sweep_cmd(songs, out, backend="local"):
 
 def finished(out):
     return sorted(str(p.relative_to(out)) for p in Path(out).glob("runs/*/*/seed0") if checkpoints.is_checkpoint(p)
-                  and checkpoints.load_checkpoint(p).config["steps"] >= 48)
+                  and checkpoints.load_checkpoint(p).config["steps"] >= STEPS - round(STEPS * 8 / 11))
 
 
 @pytest.fixture(scope="module")

@@ -320,10 +320,13 @@ def test_rollout_of_a_checkpoint_is_the_rollout_eval_scores(tmp_path):
     assert with_labels.episode_return != scored["episode_return"]  # the other task would have been told apart
 
 
-def test_bf16_and_threads_are_decided_per_run(base_run, tmp_path):
+def test_bf16_and_threads_are_decided_per_run(base_run, tmp_path, monkeypatch):
     """bf16 follows the hardware unless forced, also on resume (the saved learner state
-    does not depend on it), and the checkpoint records what the learner ran with."""
+    does not depend on it), and the checkpoint records what the learner ran with: every
+    core, unless --threads or OMP_NUM_THREADS says otherwise."""
     import shutil
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)  # `make test-all` sets it to 1
 
     assert train.Trainer(tiny_config(tmp_path / "off", bf16="off", threads=1)).learner.options.bf16 is False
     assert train.Trainer(tiny_config(tmp_path / "on", bf16="on")).learner.options.bf16 is True
@@ -333,6 +336,11 @@ def test_bf16_and_threads_are_decided_per_run(base_run, tmp_path):
     assert trainer.learner.options.bf16 is hardware.native_bf16(torch.device("cpu"))
     recorded = trainer.checkpoint_config(trainer.steps)
     assert recorded["learner"] == {"bf16": trainer.learner.options.bf16, "compiled": False, "threads": os.cpu_count()}
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert hardware.learner_threads(trainer.config) == 3
+    assert hardware.learner_threads(tiny_config(tmp_path / "two", threads=2)) == 2
+    monkeypatch.setenv("OMP_NUM_THREADS", "lots")  # not a count: every core
+    assert hardware.learner_threads(trainer.config) == os.cpu_count()
     for bad, message in ((dict(bf16="maybe"), "--bf16 must be auto, on or off, got 'maybe'"),
                          (dict(threads=0), "--threads must be at least 1, got 0")):
         with pytest.raises(train.TrainError, match=message):

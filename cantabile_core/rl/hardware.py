@@ -61,10 +61,17 @@ def core_share(runs: int = 1, reserved: int = 0) -> int:
 
 
 def learner_threads(config) -> int:
-    """The learner's torch threads: `config.threads`, or else every core. The simulation
+    """The learner's torch threads: `config.threads`, or else OMP_NUM_THREADS where the
+    environment sets it (as torch itself reads it), or else every core. The simulation
     workers take little of theirs (3 ms a step against a learner's 30-90 ms update), and
-    an update on two threads measured 52 against 87 ms on one (Skylake, fp32)."""
-    return config.threads or core_share()
+    alone on the machine an update on two threads measured 52 against 87 ms on one
+    (Skylake, fp32). Beside other busy processes, threads that wait on each other cost far
+    more than they gain: a 176-step run on two threads, while two rehearsals held both
+    cores, took 66 s of training against 23 s on one (AMD EPYC)."""
+    if config.threads:
+        return config.threads
+    omp = os.environ.get("OMP_NUM_THREADS", "")
+    return int(omp) if omp.isdigit() and int(omp) > 0 else core_share()
 
 
 def use_compile(config, device: torch.device) -> bool:
