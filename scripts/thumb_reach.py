@@ -114,6 +114,8 @@ def main(argv=None) -> int:
                  (f"  and the middle finger on a black key one step after, {n} IK iterations", 0.06, w, pw, middle_black, 1, n),
                  ("  and the index and the ring finger on white keys", 0.06, w, pw, index_ring, 0, 4),
                  (f"  and the index and the ring finger one step after, {n} IK iterations", 0.06, w, pw, index_ring, 1, n)]
+        cases += [(f"  and the {name} finger on a white key one step after, {n} IK iterations", 0.06, w, pw, ((f, False),), 1, n)
+                  for f, name in ((2, "middle"), (3, "ring"), (4, "little"))]
         for key in args.press_keys:
             for label, ty, weight, posture, fingers, lag, iterations in cases:
                 fractions, pressed, others = press(song, key, ty, weight, posture, args.depth, fingers,
