@@ -36,11 +36,7 @@ rollout: setup
 
 # One worker per core (pytest-xdist), each test file kept on one worker (module fixtures:
 # one studio, one browser); the longest files are dispatched first (tests/conftest.py).
-# Each worker, and each training run a test starts, computes on one thread
-# (OMP_NUM_THREADS, which `cantabile train` honours): threads that wait on a core the
-# other worker holds made a run's updates about three times slower.
 PYTEST := $(PY) -m pytest -q -n auto --dist loadfile --no-loadscope-reorder
-test test-all: export OMP_NUM_THREADS = 1
 
 test: setup  # the fast tier, between changes: everything not marked slow or browser
 	$(PYTEST) -m "not slow and not browser"
