@@ -15,7 +15,9 @@ from cantabile_core import checkpoints, sweep
 
 pytestmark = pytest.mark.slow  # see pyproject.toml: `make test` leaves these out
 
-STEPS, WARMUP = 88, 20  # base at 8/11 = 64 steps, residuals 24
+STEPS, WARMUP = 88, 20
+BASE_STEPS = round(STEPS * 8 / 11)  # 64: the baseline snapshots its base at 8/11
+RESIDUAL_STEPS = STEPS - BASE_STEPS  # 24: a residual trains the rest
 # Each training run on one thread (`cantabile train` honours OMP_NUM_THREADS): the other
 # pytest worker holds the other core, and threads waiting on it made the updates about
 # three times slower.
@@ -53,7 +55,7 @@ def sweep_cmd(songs, out, backend="local"):
 
 def finished(out):
     return sorted(str(p.relative_to(out)) for p in Path(out).glob("runs/*/*/seed0") if checkpoints.is_checkpoint(p)
-                  and checkpoints.load_checkpoint(p).config["steps"] >= STEPS - round(STEPS * 8 / 11))
+                  and checkpoints.load_checkpoint(p).config["steps"] >= RESIDUAL_STEPS)
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +71,7 @@ def test_local_sweep_runs_the_plan_and_reports(local_sweep):
     assert "[sweep] 8/8 done" in stdout
     assert len(finished(out)) == 8
     base = checkpoints.load_checkpoint(out / "runs/twinkle/e2e/seed0/base").config
-    assert base["steps"] == round(STEPS * 8 / 11)
+    assert base["steps"] == BASE_STEPS
     res = checkpoints.load_checkpoint(out / "runs/etude/residual_e2e/seed0").config
     assert res["residual"]["base"]["path"].endswith("runs/etude/e2e/seed0/base")
     r = subprocess.run([sys.executable, "-m", "cantabile_core.cli", "report", str(out), "--json"], capture_output=True, text=True, env=ENV, timeout=600)

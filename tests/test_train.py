@@ -326,7 +326,7 @@ def test_bf16_and_threads_are_decided_per_run(base_run, tmp_path, monkeypatch):
     core, unless --threads or OMP_NUM_THREADS says otherwise."""
     import shutil
 
-    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)  # where the environment sets it
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)  # the default checked first: every core
 
     assert train.Trainer(tiny_config(tmp_path / "off", bf16="off", threads=1)).learner.options.bf16 is False
     assert train.Trainer(tiny_config(tmp_path / "on", bf16="on")).learner.options.bf16 is True
