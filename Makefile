@@ -36,7 +36,12 @@ rollout: setup
 
 # One worker per core (pytest-xdist), each test file kept on one worker (module fixtures:
 # one studio, one browser); the longest files are dispatched first (tests/conftest.py).
+# Each worker computes on one thread (torch, BLAS): one worker per core already fills the
+# machine, and two threads per worker made every training test share its cores with the
+# other worker's. The audio metrics run on one BLAS thread in any case (RESULTS.md is
+# checked exactly: `metrics.audio_metrics`).
 PYTEST := $(PY) -m pytest -q -n auto --dist loadfile --no-loadscope-reorder
+test test-all: export OMP_NUM_THREADS := 1
 
 test: setup  # the fast tier, between changes: everything not marked slow or browser
 	$(PYTEST) -m "not slow and not browser"

@@ -15,7 +15,7 @@ shaping term applied to the assigned pairs:
 """
 
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 import itertools
 
 import numpy as np
@@ -82,7 +82,12 @@ def ot_reward(distances: Sequence[float]) -> float:
 #
 # where a chord's place (the hand's shift across the keys) is the mean of key y less finger
 # offset over the keys it sounds, its own and those still held (how the kinematic pianist
-# places its hand), and dev(n) is a key's distance from where its finger then sits. When
+# places its hand), and dev(n) is a key's distance from where its finger then sits. Given a
+# `let_go` (plan 9 on), a plan may also let held keys go at a chord, `let_go` steps before
+# it, and pays the frames each loses: a held key otherwise binds its finger, and the order
+# of the fingers beside it, to the end of its note, and the planner left out a chord's
+# note instead (Clair de Lune: key 54, held 199-211 by the index, left no finger below it
+# for keys 49 and 52 at step 210, black keys the thumb cannot take, so both went). When
 # the other hand's path is given (`plan_hand(..., keep_clear=...)`), overlap_i is how far
 # chord i's place comes nearer to it, while the hand holds that place, than the forearms
 # allow (they are 15 cm wide and stop each other: a hand stopped short misses its keys).
@@ -133,8 +138,16 @@ def _unroll(chain) -> List[tuple]:
     return out
 
 
+class HandPlan(NamedTuple):
+    """One hand's fingering (`plan_hand`), note by note."""
+
+    fingers: List[Optional[int]]  # 0-4, thumb..little; None: the note is left out
+    releases: List[int]  # the step each note's key is let go: its written release, or earlier (`let_go`)
+
+
 def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarray, hand: HandModel,
-              beam: int = BEAM, keep_clear: Optional[Tuple[np.ndarray, int]] = None) -> List[Optional[int]]:
+              beam: int = BEAM, keep_clear: Optional[Tuple[np.ndarray, int]] = None,
+              let_go: Optional[int] = None) -> HandPlan:
     """The finger (0-4) that plays each of one hand's notes, or None for a note the hand
     leaves out, losing the fewest frames (the cost above). Fingers keep their order
     across the keys, the keys still held included (no finger crosses another), a finger
@@ -142,15 +155,20 @@ def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarra
 
     `keep_clear` = (limit, side): per control step, the nearest place this hand may take
     beside the other hand (from the other's planned path), with side +1 when this hand's
-    place must stay at or above it (the right hand), -1 at or below (the left)."""
+    place must stay at or above it (the right hand), -1 at or below (the left).
+
+    `let_go` (steps, or None: never): at each chord the hand may let any of its held keys
+    go this many steps before it (never before the step after the key's onset); the note
+    then ends there, and the frames it loses count as a left-out note's do."""
     offsets = [float(x) for x in hand.offsets]
     across = sorted(range(5), key=lambda f: offsets[f])  # fingers in the order key y grows
     y = [float(key_y[n.key]) for n in notes]
     frames = [n.release - n.onset for n in notes]
     black = [bool(key_black[n.key]) for n in notes]
-    # A partial plan: (cost, place, held (note, finger) pairs, its (note, finger) pairs as a chain);
-    # the hand starts where its offsets were measured, place 0.
-    plans = [(0.0, 0.0, (), None)]
+    # A partial plan: (cost, place, held (note, finger) pairs, its (note, finger) pairs as a
+    # chain, its (note, step let go) pairs as a chain); the hand starts where its offsets
+    # were measured, place 0.
+    plans = [(0.0, 0.0, (), None, None)]
     chords = _chords(notes, key_y)
     for c_index, (onset, new) in enumerate(chords):
         if keep_clear is not None:  # the nearest the other hand comes while this chord's place is held
@@ -159,35 +177,57 @@ def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarra
             during = limit[min(onset, len(limit) - 1) : max(until, onset + 1)]
             nearest = side * float((side * during).max())
         expanded = {}
-        for cost, place, held, played in plans:
-            held = tuple((i, f) for i, f in held if notes[i].release > onset)
-            busy = {f for _, f in held}
-            free = [f for f in across if f not in busy]
-            for size in range(min(len(new), len(free)), -1, -1):
-                for chosen in itertools.combinations(new, size):
-                    left_out = sum(frames[i] for i in new if i not in chosen)
-                    for fingers in itertools.combinations(free, size):  # in order: no crossing within the chord
-                        pairs = tuple(zip(chosen, fingers))
-                        if any(black[i] and f in hand.no_black for i, f in pairs):
-                            continue
-                        sounding = held + pairs
-                        if not sounding:
-                            expanded.setdefault(("none", place), (cost + left_out, place, (), (pairs, played)))
-                            continue
-                        ordered = sorted(sounding, key=lambda p: offsets[p[1]])
-                        if any(y[a] >= y[b] for (a, _), (b, _) in zip(ordered, ordered[1:])):
-                            continue  # a new finger would cross one still holding its key
-                        here = sum(y[i] - offsets[f] for i, f in sounding) / len(sounding)
-                        far = sum(frames[i] for i, f in pairs if abs(y[i] - offsets[f] - here) > hand.reach)
-                        c = cost + left_out + MISS_FRACTION * far + MOVE * abs(here - place)
-                        if keep_clear is not None:
-                            c += COLLIDE * max(0.0, side * (nearest - here))
-                        key = (round(here, 3), tuple(sorted(sounding)))
-                        if key not in expanded or expanded[key][0] > c:
-                            expanded[key] = (c, here, sounding, (pairs, played))
+        for cost, place, still_held, played, cut in plans:
+            still_held = tuple((i, f) for i, f in still_held if notes[i].release > onset)
+            goes = [()] if let_go is None else [
+                tuple(p for p, g in zip(still_held, mask) if g)
+                for mask in itertools.product((False, True), repeat=len(still_held))]
+            for gone in goes:
+                ends = tuple((i, max(notes[i].onset + 1, onset - let_go)) for i, _ in gone)
+                lost = sum(notes[i].release - end for i, end in ends)
+                held = tuple(p for p in still_held if p not in gone)
+                _expand(expanded, cost + lost, place, held, played, (ends, cut) if ends else cut,
+                        new, onset, notes, y, frames, black, offsets, across, hand,
+                        None if keep_clear is None else (nearest, keep_clear[1]))
         plans = sorted(expanded.values(), key=lambda p: p[0])[:beam]
-    finger_of = dict(_unroll(plans[0][3]))
-    return [finger_of.get(i) for i in range(len(notes))]
+    best = plans[0]
+    finger_of, end_of = dict(_unroll(best[3])), dict(_unroll(best[4]))
+    return HandPlan([finger_of.get(i) for i in range(len(notes))],
+                    [end_of.get(i, n.release) for i, n in enumerate(notes)])
+
+
+def _expand(expanded: dict, cost: float, place: float, held: tuple, played, cut, new: List[int], onset: int,
+            notes, y, frames, black, offsets, across, hand: HandModel, clear: Optional[Tuple[float, int]]) -> None:
+    """Grows one partial plan of `plan_hand` by the chord `new` at `onset`, holding `held`,
+    every way its free fingers can take the chord's notes, into `expanded` (the cheapest
+    plan per place and keys sounding)."""
+    busy = {f for _, f in held}
+    free = [f for f in across if f not in busy]
+    for size in range(min(len(new), len(free)), -1, -1):
+        for chosen in itertools.combinations(new, size):
+            left_out = sum(frames[i] for i in new if i not in chosen)
+            for fingers in itertools.combinations(free, size):  # in order: no crossing within the chord
+                pairs = tuple(zip(chosen, fingers))
+                if any(black[i] and f in hand.no_black for i, f in pairs):
+                    continue
+                sounding = held + pairs
+                if not sounding:
+                    c = cost + left_out
+                    if ("none", place) not in expanded or expanded[("none", place)][0] > c:
+                        expanded[("none", place)] = (c, place, (), (pairs, played), cut)
+                    continue
+                ordered = sorted(sounding, key=lambda p: offsets[p[1]])
+                if any(y[a] >= y[b] for (a, _), (b, _) in zip(ordered, ordered[1:])):
+                    continue  # a new finger would cross one still holding its key
+                here = sum(y[i] - offsets[f] for i, f in sounding) / len(sounding)
+                far = sum(frames[i] for i, f in pairs if abs(y[i] - offsets[f] - here) > hand.reach)
+                c = cost + left_out + MISS_FRACTION * far + MOVE * abs(here - place)
+                if clear is not None:
+                    nearest, side = clear
+                    c += COLLIDE * max(0.0, side * (nearest - here))
+                key = (round(here, 3), tuple(sorted(sounding)))
+                if key not in expanded or expanded[key][0] > c:
+                    expanded[key] = (c, here, sounding, (pairs, played), cut)
 
 
 def split_hands(notes: Sequence[HandNote], key_y: np.ndarray, rest: Tuple[float, float],

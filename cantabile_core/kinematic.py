@@ -158,6 +158,12 @@ class Plan:
     # again then; else it holds its key to the written release. Lifted a step early
     # everywhere, twinkle's keys were up for 47 of the 56 frames it lost.
     hold_to_release: Optional[int] = None
+    # Added in plan 9. steps: the fingering planned for this hand (`refingered`, and a
+    # score without labels) may let a held key go this many steps before a chord, its lost
+    # frames counted, to free its finger, or the fingers beside it, for the chord
+    # (`fingering.plan_hand`); the stroke then ends there. None: a held key binds its
+    # finger to the written release.
+    let_go: Optional[int] = None
 
     def fingerprint_text(self) -> str:
         """The settings as the residual fingerprint hashes them: each under its name in
@@ -202,6 +208,14 @@ PLANS[7] = dataclasses.replace(PLANS[6], version=7, hold_to_release=2, hold_dept
 # It plays on plan 7's strike calibration: the probe strikes white keys only (measured
 # again on plan 8, the file came out byte-identical).
 PLANS[8] = dataclasses.replace(PLANS[7], version=8, black_press_x=0.03)
+# 9: plan 8, and the fingering planned for this hand may let a held key go 2 steps before a
+# chord that needs its finger, or the fingers beside it (`let_go`). Means over c = 0.8-1.2,
+# uncorrected, Note F1 / Onset F1: Clair de Lune refingered 0.738 / 0.422 -> 0.789 / 0.456
+# (52 of its 79 notes played, not 43), nocturne with its labels hidden 0.645 / 0.476 ->
+# 0.681 / 0.512, nocturne refingered 0.712 / 0.522 -> 0.701 / 0.520; labelled scores play as
+# in plan 8, and so does twinkle. 1 step played as 2 on nocturne, and lower on Clair de Lune
+# (0.777 / 0.454); 3 and 4 as 2 on nocturne (README).
+PLANS[9] = dataclasses.replace(PLANS[8], version=9, let_go=2)
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
 
@@ -395,12 +409,13 @@ def hand_model(press_offsets: np.ndarray, hand: int, reach: float) -> fingering_
 
 
 def strokes_planned(targets, key_positions: np.ndarray, key_black: np.ndarray, press_offsets: np.ndarray,
-                    reach: float) -> List[Stroke]:
+                    reach: float, let_go: Optional[int] = None) -> List[Stroke]:
     """Fingering planned for this hand model (`fingering.split_hands`, `fingering.plan_hand`):
     each note goes to a hand, then to the finger that loses the fewest frames of sounding
     keys, where a fingertip reaches `reach` across the keys from its place on the hand
     (`press_offsets`) and a thumb never takes a black key. Notes no finger can play are
-    left out."""
+    left out; with `let_go` (steps), a held key may be let go that long before a chord
+    that needs its finger, or the fingers beside it (the stroke ends there)."""
     runs = [fingering_lib.HandNote(key, onset, release) for key, onset, release in note_runs(targets.active)]
     key_y = key_positions[:, 1]
     hands = fingering_lib.split_hands(runs, key_y, (float(np.mean(press_offsets[:5, 1])), float(np.mean(press_offsets[5:, 1]))))
@@ -408,9 +423,10 @@ def strokes_planned(targets, key_positions: np.ndarray, key_black: np.ndarray, p
     for hand in (0, 1):
         mine = [n for n, h in zip(runs, hands) if h == hand]
         model = hand_model(press_offsets, hand, reach)
-        for n, finger in zip(mine, fingering_lib.plan_hand(mine, key_y, key_black, model)):
+        planned = fingering_lib.plan_hand(mine, key_y, key_black, model, let_go=let_go)
+        for n, finger, release in zip(mine, planned.fingers, planned.releases):
             if finger is not None:
-                strokes.append(Stroke(5 * hand + finger, n.key, n.onset, n.release, int(targets.onset_velocity[n.onset, n.key])))
+                strokes.append(Stroke(5 * hand + finger, n.key, n.onset, release, int(targets.onset_velocity[n.onset, n.key])))
     return sorted(strokes, key=lambda s: (s.onset, s.key))
 
 
@@ -670,7 +686,8 @@ class KinematicPianist:
         elif mode == "refingered":
             self.strokes = self._strokes_refingered(targets)
         elif self.plan.finger_reach is not None:
-            self.strokes = strokes_planned(targets, self.key_points, self.key_is_black, self.press_offsets, self.plan.finger_reach)
+            self.strokes = strokes_planned(targets, self.key_points, self.key_is_black, self.press_offsets,
+                                           self.plan.finger_reach, self.plan.let_go)
         else:
             self.strokes = strokes_discovered(targets, self.key_points, self.press_offsets)
         self.fingering_mode = mode
@@ -807,9 +824,10 @@ class KinematicPianist:
                 left = (self._plan_forearm(targets.steps, strokes)[1, :, 0] - self.rest_tx[1]) * self.tx_sign[1]
                 limit = left + self.rest_forearm_y[1] + FOREARM_CLEARANCE - self.rest_forearm_y[0]
                 keep_clear = (limit, 1)
-            fingers = fingering_lib.plan_hand(notes, key_y, self.key_is_black, model, keep_clear=keep_clear)
-            strokes += [Stroke(5 * hand + f, s.key, s.onset, s.release, s.velocity)
-                        for s, f in zip(mine, fingers) if f is not None]
+            planned = fingering_lib.plan_hand(notes, key_y, self.key_is_black, model, keep_clear=keep_clear,
+                                              let_go=self.plan.let_go)
+            strokes += [Stroke(5 * hand + f, s.key, s.onset, release, s.velocity)
+                        for s, f, release in zip(mine, planned.fingers, planned.releases) if f is not None]
         return sorted(strokes, key=lambda s: (s.onset, s.key))
 
     def _plan_forearm(self, steps: int, strokes: Optional[Sequence[Stroke]] = None) -> np.ndarray:

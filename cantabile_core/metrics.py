@@ -193,10 +193,16 @@ def _pad(a: np.ndarray, b: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
 
 
 def audio_metrics(reference_audio: np.ndarray, performance_audio: np.ndarray, sample_rate: int) -> Dict[str, Optional[float]]:
+    """Mel-L2 and loudness correlation. Computed on one BLAS thread: the mel projection is a
+    matrix product whose rounding depends on how many threads share it (twinkle's Mel-L2
+    moved in its seventh digit under OMP_NUM_THREADS=1), and RESULTS.md is checked exactly."""
+    from threadpoolctl import threadpool_limits
+
     ref, perf = _pad(reference_audio, performance_audio)
-    mel_ref, mel_perf = _mel_db(ref, sample_rate), _mel_db(perf, sample_rate)
-    mel_l2 = float(np.mean(np.linalg.norm(mel_ref - mel_perf, axis=1)))
-    loud_ref, loud_perf = _rms_db(ref), _rms_db(perf)
+    with threadpool_limits(limits=1, user_api="blas"):
+        mel_ref, mel_perf = _mel_db(ref, sample_rate), _mel_db(perf, sample_rate)
+        mel_l2 = float(np.mean(np.linalg.norm(mel_ref - mel_perf, axis=1)))
+        loud_ref, loud_perf = _rms_db(ref), _rms_db(perf)
     if np.std(loud_ref) == 0 or np.std(loud_perf) == 0:
         corr = None
     else:

@@ -13,7 +13,7 @@ song and fingering, beside the plans: how a residual is judged against its base.
     python scripts/compare_plans.py [--plans 6 7] [--variant 6:hold_to_release=2 ...]
                                     [--checkpoint DIR ...]
                                     [--songs twinkle nocturne clair_de_lune]
-                                    [--intensities 0.8 0.9 1 1.1 1.2] [--fingerings labels ot]
+                                    [--intensities 0.8 0.9 1 1.1 1.2] [--fingerings labels refingered ot]
 """
 
 import argparse
@@ -49,9 +49,9 @@ def means(per_intensity) -> np.ndarray:
     return np.mean([[scores[m] or 0.0 for m in METRICS] for scores in per_intensity], axis=0)
 
 
-def mean_scores(plan: kinematic.Plan, envs) -> np.ndarray:
-    """A plan's means over the envs (one per intensity)."""
-    return means(score(envs, plan).values())
+def mean_scores(plan: kinematic.Plan, envs, fingering: str = "auto") -> np.ndarray:
+    """A plan's means over the envs (one per intensity), played with `fingering` (the pianist's)."""
+    return means(score(envs, plan, fingering).values())
 
 
 def checkpoint_scores(directory: Path, song, intensities) -> np.ndarray:
@@ -82,7 +82,9 @@ def main(argv=None) -> int:
                         help="a checkpoint directory, scored on its own song and fingering")
     parser.add_argument("--songs", nargs="+", default=["twinkle", "nocturne", "clair_de_lune"])
     parser.add_argument("--intensities", type=float, nargs="+", default=[0.8, 0.9, 1.0, 1.1, 1.2])
-    parser.add_argument("--fingerings", nargs="+", default=["labels"], choices=["labels", "ot"])
+    parser.add_argument("--fingerings", nargs="+", default=["labels"], choices=["labels", "refingered", "ot"],
+                        help="the labels; the labels' hands with the fingers planned for this hand (refingered); "
+                             "planned without the labels (ot)")
     args = parser.parse_args(argv)
     configs = [(d, checkpoints.read_config(d)) for d in args.checkpoint]
     names = list(dict.fromkeys(list(args.songs) + [config["song"] for _, config in configs]))
@@ -98,14 +100,16 @@ def main(argv=None) -> int:
     fingerings = list(dict.fromkeys(list(args.fingerings) + [checkpoints.fingering_of(config) for _, config in configs]))
     for fingering in fingerings:
         for name, song in loaded.items():
-            if fingering == "labels" and not song.has_fingering:
+            if fingering in ("labels", "refingered") and not song.has_fingering:
                 continue
-            envs = {c: CantabileEnv(song, TaskConfig(intensity=c, fingering=fingering), seed=0) for c in args.intensities}
-            cells = [f"{label}: " + " / ".join(f"{x:.3f}" for x in mean_scores(plan, envs)) for label, plan in plans]
+            envs = {c: CantabileEnv(song, TaskConfig(intensity=c, fingering=rollout.task_fingering(fingering)), seed=0)
+                    for c in args.intensities}
+            cells = [f"{label}: " + " / ".join(f"{x:.3f}" for x in mean_scores(plan, envs, fingering))
+                     for label, plan in plans]
             cells += [f"{d}{' (refingered)' if checkpoints.rehearsed_fingering(config) == 'refingered' else ''}: "
                       + " / ".join(f"{x:.3f}" for x in checkpoint_scores(d, song, args.intensities))
                       for d, config in configs if config["song"] == name and checkpoints.fingering_of(config) == fingering]
-            print(f"{name:14s} {fingering:6s} " + "   ".join(cells), flush=True)
+            print(f"{name:14s} {fingering:10s} " + "   ".join(cells), flush=True)
     return 0
 
 

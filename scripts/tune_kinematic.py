@@ -48,11 +48,11 @@ SPACE = {
 }
 
 
-def score(envs, plan: kinematic.Plan) -> dict:
+def score(envs, plan: kinematic.Plan, fingering: str = "auto") -> dict:
     out = {}
     for name, env in envs.items():
         env.reset()
-        m = rollout.rollout(env, kinematic.KinematicPianist(env, plan=plan)).metrics(with_audio=False)
+        m = rollout.rollout(env, kinematic.KinematicPianist(env, plan=plan, fingering=fingering)).metrics(with_audio=False)
         out[name] = {"note_f1": m["note_f1"], "onset_f1": m["onset_f1"], "velocity_f1": m["velocity_f1"]}
     return out
 

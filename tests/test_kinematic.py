@@ -275,7 +275,7 @@ def test_plans_compare_with_a_setting_changed():
     with pytest.raises(argparse.ArgumentTypeError, match="hold_depth"):  # names the settings there are
         compare_plans.variant("6:hold_deep=0.03")
     with pytest.raises(argparse.ArgumentTypeError, match=re.escape(f"PLAN one of {sorted(kinematic.PLANS)}")):
-        compare_plans.variant("9:hold_depth=0.03")
+        compare_plans.variant(f"{max(kinematic.PLANS) + 1}:hold_depth=0.03")
 
 
 def test_a_checkpoint_compares_beside_the_plans(capsys, tmp_path):

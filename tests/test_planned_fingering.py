@@ -16,32 +16,32 @@ HAND = HandModel(offsets=(0.0, 0.02, 0.04, 0.06, 0.08), reach=0.015, no_black=(0
 
 def test_a_chord_under_the_hand_is_played_finger_by_key_without_moving():
     notes = [HandNote(k, 0, 10) for k in (0, 1, 2, 4)]
-    assert fingering.plan_hand(notes, KEY_Y, BLACK, HAND) == [0, 1, 2, 4]
+    assert fingering.plan_hand(notes, KEY_Y, BLACK, HAND).fingers == [0, 1, 2, 4]
 
 
 def test_the_thumb_never_takes_a_black_key_and_fingers_never_cross():
     # five keys in a row need all five fingers, the thumb on the lowest, black key
     notes = [HandNote(k, 0, 10) for k in (3, 4, 5, 6, 7)]
-    assert fingering.plan_hand(notes, KEY_Y, BLACK, HandModel(HAND.offsets, HAND.reach)) == [0, 1, 2, 3, 4]
-    fingers = fingering.plan_hand(notes, KEY_Y, BLACK, HAND)  # the four fingers take four, one key is left out
+    assert fingering.plan_hand(notes, KEY_Y, BLACK, HandModel(HAND.offsets, HAND.reach)).fingers == [0, 1, 2, 3, 4]
+    fingers = fingering.plan_hand(notes, KEY_Y, BLACK, HAND).fingers  # the four fingers take four, one key is left out
     assert fingers[0] != 0 and sum(f is None for f in fingers) == 1
     played = [f for f in fingers if f is not None]
     assert played == [1, 2, 3, 4]
     held = [HandNote(5, 0, 30), HandNote(4, 10, 20)]  # key 4 struck under a held key 5
-    first, second = fingering.plan_hand(held, KEY_Y, BLACK, HAND)
+    first, second = fingering.plan_hand(held, KEY_Y, BLACK, HAND).fingers
     assert second < first, "the finger on the lower key is the one lower on the hand"
 
 
 def test_a_chord_wider_than_the_hand_leaves_out_its_shortest_note():
     # keys 0 and 11 are 22 cm apart: the hand's five fingers span 8 cm and a reach each side
     notes = [HandNote(0, 0, 40), HandNote(11, 0, 4)]
-    fingers = fingering.plan_hand(notes, KEY_Y, BLACK, HAND)
+    fingers = fingering.plan_hand(notes, KEY_Y, BLACK, HAND).fingers
     assert fingers[0] is not None and fingers[1] is None
 
 
 def test_six_keys_at_once_leave_one_out():
     notes = [HandNote(k, 0, 10 + k) for k in (0, 1, 2, 4, 5, 6)]
-    fingers = fingering.plan_hand(notes, KEY_Y, BLACK, HAND)
+    fingers = fingering.plan_hand(notes, KEY_Y, BLACK, HAND).fingers
     assert sum(f is None for f in fingers) == 1 and fingers[0] is None  # the shortest goes
     played = [f for f in fingers if f is not None]
     assert played == sorted(played) and len(set(played)) == 5
@@ -61,13 +61,29 @@ def test_two_voices_split_low_to_the_left_hand_and_the_hands_never_cross():
 def test_a_hand_kept_clear_of_the_other_plays_from_the_side_it_is_allowed():
     # key 2 alone: the middle finger plays it from place 0, where the hand need not move
     note = [HandNote(2, 0, 10)]
-    assert fingering.plan_hand(note, KEY_Y, BLACK, HAND) == [2]
+    assert fingering.plan_hand(note, KEY_Y, BLACK, HAND).fingers == [2]
     # the other hand's forearm keeps this one at place 0.03 or above (it is the right hand):
     # only the thumb (place 0.04) plays key 2 from there
     steps = np.full(20, 0.03)
-    assert fingering.plan_hand(note, KEY_Y, BLACK, HAND, keep_clear=(steps, 1)) == [0]
+    assert fingering.plan_hand(note, KEY_Y, BLACK, HAND, keep_clear=(steps, 1)).fingers == [0]
     # at -0.03 or below (a left hand), the little finger (place -0.04)
-    assert fingering.plan_hand(note, KEY_Y, BLACK, HAND, keep_clear=(-steps, -1)) == [4]
+    assert fingering.plan_hand(note, KEY_Y, BLACK, HAND, keep_clear=(-steps, -1)).fingers == [4]
     # the limit counts only while the chord's place is held: cleared before the note, free again
     later = np.where(np.arange(20) < 5, 0.03, -1.0)
-    assert fingering.plan_hand([HandNote(2, 10, 15)], KEY_Y, BLACK, HAND, keep_clear=(later, 1)) == [2]
+    assert fingering.plan_hand([HandNote(2, 10, 15)], KEY_Y, BLACK, HAND, keep_clear=(later, 1)).fingers == [2]
+
+
+def test_a_held_key_is_let_go_for_a_chord_that_needs_its_finger_only_when_the_plan_lets_go():
+    # key 2 sounds to step 31; at step 10 a five-note chord above it needs all five fingers
+    notes = [HandNote(2, 0, 31)] + [HandNote(k, 10, 40) for k in (4, 5, 6, 7, 8)]
+    held = fingering.plan_hand(notes, KEY_Y, BLACK, HAND)  # key 2 binds its finger to step 31
+    assert held.releases == [n.release for n in notes]
+    assert held.fingers[0] == 0 and sum(f is None for f in held.fingers[1:]) == 1, \
+        "key 2 (31 frames) is kept and one note of the chord (30) is left out"
+    freed = fingering.plan_hand(notes, KEY_Y, BLACK, HAND, let_go=2)
+    assert freed.fingers[0] is not None and freed.fingers[1:] == [0, 1, 2, 3, 4], \
+        "key 2 is let go (23 frames) and the chord is played whole"
+    assert freed.releases == [8] + [40] * 5, "key 2 ends 2 steps before the chord; the chord keeps its releases"
+    # a key is never let go before the step after its onset
+    late = [HandNote(2, 9, 31)] + notes[1:]
+    assert fingering.plan_hand(late, KEY_Y, BLACK, HAND, let_go=2).releases[0] == 10
