@@ -111,8 +111,10 @@ def notes_added(config: dict) -> int:
 
 
 def places_moved(config: dict) -> int:
-    """How many chords a rehearsal's search moved its hand's place for (`kinematic.Rehearsal.places`)."""
-    return len({(change["hand"], change["onset"]) for change in _search_changes(config) if "place" in change})
+    """How many chords a rehearsal's search moved its hand's place for (`kinematic.Rehearsal.places`):
+    each chord's last change is its place, and one the search moved back to 0 is not moved."""
+    last = {(change["hand"], change["onset"]): change["place"] for change in _search_changes(config) if "place" in change}
+    return sum(abs(place) > 1e-9 for place in last.values())
 
 
 def strikes_retimed(config: dict) -> int:

@@ -177,57 +177,52 @@ def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarra
             during = limit[min(onset, len(limit) - 1) : max(until, onset + 1)]
             nearest = side * float((side * during).max())
         expanded = {}
+
+        def grow(cost, place, held, played, cut):
+            """Grows one partial plan by this chord, holding `held`, every way its free fingers
+            can take the chord's notes, into `expanded` (the cheapest plan per place and keys sounding)."""
+            busy = {f for _, f in held}
+            free = [f for f in across if f not in busy]
+            for size in range(min(len(new), len(free)), -1, -1):
+                for chosen in itertools.combinations(new, size):
+                    left_out = sum(frames[i] for i in new if i not in chosen)
+                    for fingers in itertools.combinations(free, size):  # in order: no crossing within the chord
+                        pairs = tuple(zip(chosen, fingers))
+                        if any(black[i] and f in hand.no_black for i, f in pairs):
+                            continue
+                        sounding = held + pairs
+                        if not sounding:
+                            c = cost + left_out
+                            if ("none", place) not in expanded or expanded[("none", place)][0] > c:
+                                expanded[("none", place)] = (c, place, (), (pairs, played), cut)
+                            continue
+                        ordered = sorted(sounding, key=lambda p: offsets[p[1]])
+                        if any(y[a] >= y[b] for (a, _), (b, _) in zip(ordered, ordered[1:])):
+                            continue  # a new finger would cross one still holding its key
+                        here = sum(y[i] - offsets[f] for i, f in sounding) / len(sounding)
+                        far = sum(frames[i] for i, f in pairs if abs(y[i] - offsets[f] - here) > hand.reach)
+                        c = cost + left_out + MISS_FRACTION * far + MOVE * abs(here - place)
+                        if keep_clear is not None:
+                            c += COLLIDE * max(0.0, side * (nearest - here))
+                        key = (round(here, 3), tuple(sorted(sounding)))
+                        if key not in expanded or expanded[key][0] > c:
+                            expanded[key] = (c, here, sounding, (pairs, played), cut)
+
         for cost, place, still_held, played, cut in plans:
             still_held = tuple((i, f) for i, f in still_held if notes[i].release > onset)
-            goes = [()] if let_go is None else [
+            goes = [()] if let_go is None else [  # which held keys to let go: none, or any of them
                 tuple(p for p, g in zip(still_held, mask) if g)
                 for mask in itertools.product((False, True), repeat=len(still_held))]
             for gone in goes:
                 ends = tuple((i, max(notes[i].onset + 1, onset - let_go)) for i, _ in gone)
                 lost = sum(notes[i].release - end for i, end in ends)
-                held = tuple(p for p in still_held if p not in gone)
-                _expand(expanded, cost + lost, place, held, played, (ends, cut) if ends else cut,
-                        new, onset, notes, y, frames, black, offsets, across, hand,
-                        None if keep_clear is None else (nearest, keep_clear[1]))
+                grow(cost + lost, place, tuple(p for p in still_held if p not in gone), played,
+                     (ends, cut) if ends else cut)
         plans = sorted(expanded.values(), key=lambda p: p[0])[:beam]
     best = plans[0]
     finger_of, end_of = dict(_unroll(best[3])), dict(_unroll(best[4]))
     return HandPlan([finger_of.get(i) for i in range(len(notes))],
                     [end_of.get(i, n.release) for i, n in enumerate(notes)])
-
-
-def _expand(expanded: dict, cost: float, place: float, held: tuple, played, cut, new: List[int], onset: int,
-            notes, y, frames, black, offsets, across, hand: HandModel, clear: Optional[Tuple[float, int]]) -> None:
-    """Grows one partial plan of `plan_hand` by the chord `new` at `onset`, holding `held`,
-    every way its free fingers can take the chord's notes, into `expanded` (the cheapest
-    plan per place and keys sounding)."""
-    busy = {f for _, f in held}
-    free = [f for f in across if f not in busy]
-    for size in range(min(len(new), len(free)), -1, -1):
-        for chosen in itertools.combinations(new, size):
-            left_out = sum(frames[i] for i in new if i not in chosen)
-            for fingers in itertools.combinations(free, size):  # in order: no crossing within the chord
-                pairs = tuple(zip(chosen, fingers))
-                if any(black[i] and f in hand.no_black for i, f in pairs):
-                    continue
-                sounding = held + pairs
-                if not sounding:
-                    c = cost + left_out
-                    if ("none", place) not in expanded or expanded[("none", place)][0] > c:
-                        expanded[("none", place)] = (c, place, (), (pairs, played), cut)
-                    continue
-                ordered = sorted(sounding, key=lambda p: offsets[p[1]])
-                if any(y[a] >= y[b] for (a, _), (b, _) in zip(ordered, ordered[1:])):
-                    continue  # a new finger would cross one still holding its key
-                here = sum(y[i] - offsets[f] for i, f in sounding) / len(sounding)
-                far = sum(frames[i] for i, f in pairs if abs(y[i] - offsets[f] - here) > hand.reach)
-                c = cost + left_out + MISS_FRACTION * far + MOVE * abs(here - place)
-                if clear is not None:
-                    nearest, side = clear
-                    c += COLLIDE * max(0.0, side * (nearest - here))
-                key = (round(here, 3), tuple(sorted(sounding)))
-                if key not in expanded or expanded[key][0] > c:
-                    expanded[key] = (c, here, sounding, (pairs, played), cut)
 
 
 def split_hands(notes: Sequence[HandNote], key_y: np.ndarray, rest: Tuple[float, float],

@@ -55,13 +55,37 @@ def kinematic_rows(song, baseline):
             for mode in (("labels", "refingered", "ot") if song.has_fingering else ("ot",))]
 
 
-def residual_base_rows(song, configs, baseline):
-    """A shipped residual trained on an earlier plan of the kinematic pianist is compared
-    with that plan (`kinematic_plan<N>`), the base it refines, not with today's."""
-    plans = sorted({checkpoints.kinematic_plan(c["residual"]["base"]).version for c in configs
-                    if evaluation.method_label(c) == "residual_kinematic"} - {kinematic.PLAN.version})
-    return [untrained_row(song, f"kinematic_plan{v}", "labels" if song.has_fingering else "ot", baseline,
-                          trained_on=f"no training (plan {v}, the shipped residual's base)") for v in plans]
+def base_plan(config: dict) -> int:
+    """The plan of the kinematic pianist a shipped residual refines, or a rehearsal corrects."""
+    base = config["residual"]["base"] if config.get("residual") else config["rehearsal"]["base"]
+    return checkpoints.kinematic_plan(base).version
+
+
+def base_name(song, config: dict) -> str:
+    """The row (method) of the kinematic pianist a shipped residual or rehearsal is compared
+    with: its plan (`kinematic_plan<N>` when not today's) and its fingering."""
+    plan = base_plan(config)
+    name = "kinematic" if plan == kinematic.PLAN.version else f"kinematic_plan{plan}"
+    if config.get("residual"):
+        return name + ("" if song.has_fingering else "_ot")
+    return name + ("_refingered" if checkpoints.rehearsed_fingering(config) == "refingered" else "")
+
+
+def earlier_base_rows(song, configs, baseline):
+    """A shipped residual or rehearsal made on an earlier plan of the kinematic pianist is
+    compared with that plan (`kinematic_plan<N>`, with its fingering), the base it refines
+    or corrects, not with today's."""
+    wanted = {}  # (plan, fingering) -> what it is the base of
+    for c in configs:
+        method = evaluation.method_label(c)
+        if method == "residual_kinematic":
+            wanted.setdefault((base_plan(c), "labels" if song.has_fingering else "ot"), "residual")
+        elif method == rehearsal.METHOD:
+            refingered = checkpoints.rehearsed_fingering(c) == "refingered"
+            wanted.setdefault((base_plan(c), "refingered" if refingered else "labels"), "rehearsal")
+    return [untrained_row(song, f"kinematic_plan{v}", fingering, baseline,
+                          trained_on=f"no training (plan {v}, the shipped {what}'s base)")
+            for (v, fingering), what in sorted(wanted.items()) if v != kinematic.PLAN.version]
 
 
 def made_on() -> dict:
@@ -96,7 +120,7 @@ def collect(only=None, kept=None):
             sweep["checkpoint"] = str(Path(sweep["checkpoint"]).relative_to(ROOT))
         baseline = next((r for r in rows if r["method"] == "robopianist"), None)
         rows += kinematic_rows(song, baseline)
-        rows += residual_base_rows(song, configs, baseline)
+        rows += earlier_base_rows(song, configs, baseline)
         if song_name in KINEMATIC_SWEEP_SONGS:
             sweeps.append(evaluation.intensity_sweep(song, "kinematic"))
         data["songs"][song_name] = {"rows": rows, "sweeps": sweeps, "fingering": fingering_comparison(dirs, rows)}
@@ -215,10 +239,10 @@ def render(data) -> str:
         verdict = velocity_verdict(rows)
         if verdict:
             lines += ["", verdict]
-        residual_note = residual_on_kinematic_note(rows)
+        residual_note = residual_on_kinematic_note(songs.load(song), rows)
         if residual_note:
             lines += ["", residual_note]
-        rehearsal_line = rehearsal_note(rows, block["sweeps"])
+        rehearsal_line = rehearsal_note(songs.load(song), rows, block["sweeps"])
         if rehearsal_line:
             lines += ["", rehearsal_line]
         if any(r["relative"] for r in rows):
@@ -287,12 +311,14 @@ def kinematic_fingering_note(rows) -> str:
             + ("within" if gap >= -0.05 else "not within") + " 0.05 of the labelled run on Note F1.")
 
 
-def residual_on_kinematic_note(rows) -> str:
+def residual_on_kinematic_note(song, rows) -> str:
     """The residual on the kinematic base against the base it refines, whichever way it goes."""
     res = next((r for r in rows if r["method"] == "residual_kinematic"), None)
-    kin = next((r for r in rows if r["method"].startswith("kinematic_plan")), None) or \
-        next((r for r in rows if r["method"] == "kinematic"), None)
-    if not (kin and res):
+    if res is None:
+        return ""
+    base = base_name(song, checkpoints.read_config(ROOT / res["checkpoint"]))
+    kin = next((r for r in rows if r["method"] == base), None)
+    if kin is None:
         return ""
     parts = []
     for key, name, digits in (("note_f1", "Note F1", 3), ("onset_f1", "Onset F1", 3), ("velocity_f1", "Velocity F1", 3),
@@ -308,16 +334,16 @@ def residual_on_kinematic_note(rows) -> str:
             + ("each at least the base's." if held else "not both at least the base's."))
 
 
-def rehearsal_note(rows, sweeps) -> str:
+def rehearsal_note(song, rows, sweeps) -> str:
     """The rehearsed kinematic pianist against the kinematic pianist it corrects (with the
-    fingering it chose, `rehearsal.choose_fingering`)."""
+    fingering it chose, `rehearsal.choose_fingering`, on the plan it was rehearsed on)."""
     reh = next((r for r in rows if r["method"] == rehearsal.METHOD), None)
     if reh is None:
         return ""
     config = checkpoints.read_config(ROOT / reh["checkpoint"])
     fingering = checkpoints.rehearsed_fingering(config)
     moved, added, places = checkpoints.fingers_moved(config), checkpoints.notes_added(config), checkpoints.places_moved(config)
-    base = "kinematic_refingered" if fingering == "refingered" else "kinematic"
+    base = base_name(song, config)
     kin = next((r for r in rows if r["method"] == base), None)
     if kin is None:
         return ""
@@ -327,8 +353,12 @@ def rehearsal_note(rows, sweeps) -> str:
     slope = slopes.get(reh["checkpoint"])
     swept = ("" if slope is None else f"; intensity slope {_f(slope)}" if base != "kinematic" or "kinematic" not in slopes
              else f"; intensity slope {_f(slopes['kinematic'])} -> {_f(slope)}")
+    plan = base_plan(config)
     chose = (" It plays refingered (the labels' hands, the fingers planned for this hand), which scored better "
-             "uncorrected than the labels, so it is compared with `kinematic_refingered`." if base != "kinematic" else "")
+             "uncorrected than the labels" if fingering == "refingered" else "")
+    if plan != kinematic.PLAN.version:
+        chose += (", and" if chose else " It") + f" was rehearsed on plan {plan}, on which it replays"
+    chose += f", so it is compared with `{base}`." if chose else ""
     found = ", ".join(part for part in (f"moving {moved} of them" if moved else "",
                                         f"giving {added} that the fingering left out a finger" if added else "",
                                         f"moving its hand's place for {places} chord{'s' * (places != 1)}" if places else "")

@@ -312,7 +312,7 @@ def test_a_search_for_fingers_keeps_what_sounds_more_and_the_rehearsal_replays_i
     search = result.fingers
     changed = search["changed"]
     assert search["intensity"] == 1.0 and search["passes"] == 1
-    # Measured (plan 8): the labels score 1.672 uncorrected; two fingers and three places raise it to 1.796 (38 performances).
+    # Measured (plans 8 and 9): the labels score 1.672 uncorrected; two fingers and three places raise it to 1.796 (38 performances).
     assert changed and search["score_after"] > search["score_before"]
     assert [c["score"] for c in changed] == sorted(c["score"] for c in changed) and changed[-1]["score"] == search["score_after"]
     labelled = {(s.onset, s.key): s.finger for s in kinematic.strokes_from_labels(
@@ -335,7 +335,7 @@ def test_a_search_for_fingers_keeps_what_sounds_more_and_the_rehearsal_replays_i
     assert performance["note_f1"] + performance["onset_f1"] == pytest.approx(search["score_after"], abs=1e-4)
     directory = rehearsal.save(tmp_path / "twinkle", song, result)
     assert checkpoints.read_config(directory)["rehearsal"]["fingers"] == search
-    assert checkpoints.places_moved(checkpoints.read_config(directory)) == len(last)
+    assert checkpoints.places_moved(checkpoints.read_config(directory)) == sum(abs(d) > 1e-9 for d in last.values())
     env, policy = rollout.build_policy(directory, song, 1.0)
     assert {(s.onset, s.key): s.finger for s in policy.strokes} == fingers
     assert np.array_equal(policy.rehearsal.places, result.rehearsal.places)
@@ -436,3 +436,12 @@ def test_cli_offers_the_pianists_fingerings():
     for command in ("rehearse", "rollout"):
         (choice,) = [a.choices for a in commands[command]._actions if a.dest == "fingering"]
         assert tuple(choice) == kinematic.FINGERINGS, command
+
+
+def test_a_chord_whose_place_the_search_moved_back_is_not_counted_as_moved():
+    # the search moved the left hand's place for the chord at step 10 by 1 cm, then back to 0
+    # (a later trial of another of its notes), and the right hand's at step 20 by -2 cm
+    changed = [{"onset": 10, "key": 40, "hand": 1, "place": 0.01}, {"onset": 20, "key": 50, "hand": 0, "place": -0.02},
+               {"onset": 10, "key": 41, "hand": 1, "place": 0.0}, {"onset": 30, "key": 45, "from": 6, "to": 7}]
+    config = {"rehearsal": {"fingers": {"changed": changed}}}
+    assert checkpoints.places_moved(config) == 1 and checkpoints.fingers_moved(config) == 1

@@ -146,8 +146,10 @@ def cmd_rehearse(args) -> int:
         if args.quiet:
             return
         if "place" in change:
+            moved_to = (f"moved {change['place'] * 100:+.0f} cm" if abs(change["place"]) > 1e-9
+                        else "moved back to the plan's")  # a place is the chord's sum of moves
             what = (f"the {('right', 'left')[change['hand']]} hand's place for key {change['key']} at step "
-                    f"{change['onset']} moved {change['place'] * 100:+.0f} cm")
+                    f"{change['onset']} {moved_to}")
         else:
             was = "left out by the fingering" if change["from"] is None else f"from finger {change['from']}"
             what = f"key {change['key']} at step {change['onset']} {was} to finger {change['to']}"
