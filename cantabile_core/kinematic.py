@@ -214,7 +214,7 @@ PLANS[8] = dataclasses.replace(PLANS[7], version=8, black_press_x=0.03)
 # (52 of its 79 notes played, not 43), nocturne with its labels hidden 0.645 / 0.476 ->
 # 0.681 / 0.512, nocturne refingered 0.712 / 0.522 -> 0.701 / 0.520; labelled scores play as
 # in plan 8, and so does twinkle. 1 step played as 2 on nocturne, and lower on Clair de Lune
-# (0.777 / 0.454); 3 and 4 as 2 on nocturne (README).
+# (0.777 / 0.454); on nocturne refingered 3 played as 2 and 4 0.703 / 0.517 (README).
 PLANS[9] = dataclasses.replace(PLANS[8], version=9, let_go=2)
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
