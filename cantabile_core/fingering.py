@@ -191,20 +191,18 @@ def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarra
                         if any(black[i] and f in hand.no_black for i, f in pairs):
                             continue
                         sounding = held + pairs
-                        if not sounding:
-                            c = cost + left_out
-                            if ("none", place) not in expanded or expanded[("none", place)][0] > c:
-                                expanded[("none", place)] = (c, place, (), (pairs, played), cut)
-                            continue
-                        ordered = sorted(sounding, key=lambda p: offsets[p[1]])
-                        if any(y[a] >= y[b] for (a, _), (b, _) in zip(ordered, ordered[1:])):
-                            continue  # a new finger would cross one still holding its key
-                        here = sum(y[i] - offsets[f] for i, f in sounding) / len(sounding)
-                        far = sum(frames[i] for i, f in pairs if abs(y[i] - offsets[f] - here) > hand.reach)
-                        c = cost + left_out + MISS_FRACTION * far + MOVE * abs(here - place)
-                        if keep_clear is not None:
-                            c += COLLIDE * max(0.0, side * (nearest - here))
-                        key = (round(here, 3), tuple(sorted(sounding)))
+                        if not sounding:  # the hand sounds nothing: it stays where it is
+                            key, here, c = ("none", place), place, cost + left_out
+                        else:
+                            ordered = sorted(sounding, key=lambda p: offsets[p[1]])
+                            if any(y[a] >= y[b] for (a, _), (b, _) in zip(ordered, ordered[1:])):
+                                continue  # a new finger would cross one still holding its key
+                            here = sum(y[i] - offsets[f] for i, f in sounding) / len(sounding)
+                            far = sum(frames[i] for i, f in pairs if abs(y[i] - offsets[f] - here) > hand.reach)
+                            c = cost + left_out + MISS_FRACTION * far + MOVE * abs(here - place)
+                            if keep_clear is not None:
+                                c += COLLIDE * max(0.0, side * (nearest - here))
+                            key = (round(here, 3), tuple(sorted(sounding)))
                         if key not in expanded or expanded[key][0] > c:
                             expanded[key] = (c, here, sounding, (pairs, played), cut)
 
