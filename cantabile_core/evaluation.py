@@ -137,14 +137,18 @@ def untrained_rollout(song, name: str, intensity: float = 1.0, fingering: str = 
     return rollout.rollout(env, policy, seed=seed), env
 
 
+def untrained_method(song, name: str, fingering: str, mode: str) -> str:
+    """An untrained policy's method in the table: its name, `_ot` where it played a labelled
+    score with the labels hidden (`mode`, the env's fingering mode), `_refingered` refingered."""
+    return name + ("_ot" if mode == "ot" and song.has_fingering else "") + ("_refingered" if fingering == "refingered" else "")
+
+
 def evaluate_untrained(song, name: str, fingering: str = "auto", taus: Optional[Sequence[float]] = None) -> Dict:
     """A table row for an untrained policy: `kinematic` with the song's labels,
     `kinematic_refingered` with the labels' hands and fingers planned for this hand,
     `kinematic_ot` with fingering discovered (labels hidden)."""
     result, env = untrained_rollout(song, name, fingering=fingering)
-    label = name + ("_ot" if env.task.fingering_mode == "ot" and song.has_fingering else "") \
-        + ("_refingered" if fingering == "refingered" else "")
-    row = {"checkpoint": None, "method": label, "policy": name, "fingering": fingering, "train_steps": 0,
+    row = {"checkpoint": None, "method": untrained_method(song, name, fingering, env.task.fingering_mode), "policy": name, "fingering": fingering, "train_steps": 0,
            "seed": 0, **result.metrics()}
     ref = metrics.onsets_of(metrics.notes_of(result.reference_midi()))
     perf = metrics.onsets_of(metrics.notes_of(result.performance_midi()))

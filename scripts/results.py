@@ -14,7 +14,7 @@ import platform
 import sys
 from pathlib import Path
 
-from cantabile_core import checkpoints, evaluation, kinematic, metrics, protocols, rehearsal, songs
+from cantabile_core import checkpoints, evaluation, kinematic, metrics, protocols, rehearsal, rollout, songs
 from cantabile_core import constants as C
 from cantabile_core.files import atomic_write_bytes
 from cantabile_core.rl import hardware
@@ -61,14 +61,20 @@ def base_plan(config: dict) -> int:
     return checkpoints.kinematic_plan(base).version
 
 
+def base_fingering(song, config: dict) -> str:
+    """The fingering of the kinematic pianist a shipped residual refines (the labels, or for
+    a score without them the planned one) or a rehearsal corrects (the one it rehearsed)."""
+    if config.get("residual"):
+        return "labels" if song.has_fingering else "ot"
+    return "refingered" if checkpoints.rehearsed_fingering(config) == "refingered" else "labels"
+
+
 def base_name(song, config: dict) -> str:
     """The row (method) of the kinematic pianist a shipped residual or rehearsal is compared
     with: its plan (`kinematic_plan<N>` when not today's) and its fingering."""
-    plan = base_plan(config)
+    plan, fingering = base_plan(config), base_fingering(song, config)
     name = "kinematic" if plan == kinematic.PLAN.version else f"kinematic_plan{plan}"
-    if config.get("residual"):
-        return name + ("" if song.has_fingering else "_ot")
-    return name + ("_refingered" if checkpoints.rehearsed_fingering(config) == "refingered" else "")
+    return evaluation.untrained_method(song, name, fingering, rollout.task_fingering(fingering))
 
 
 def earlier_base_rows(song, configs, baseline):
@@ -77,12 +83,9 @@ def earlier_base_rows(song, configs, baseline):
     or corrects, not with today's."""
     wanted = {}  # (plan, fingering) -> what it is the base of
     for c in configs:
-        method = evaluation.method_label(c)
-        if method == "residual_kinematic":
-            wanted.setdefault((base_plan(c), "labels" if song.has_fingering else "ot"), "residual")
-        elif method == rehearsal.METHOD:
-            refingered = checkpoints.rehearsed_fingering(c) == "refingered"
-            wanted.setdefault((base_plan(c), "refingered" if refingered else "labels"), "rehearsal")
+        what = {"residual_kinematic": "residual", rehearsal.METHOD: "rehearsal"}.get(evaluation.method_label(c))
+        if what is not None:
+            wanted.setdefault((base_plan(c), base_fingering(song, c)), what)
     return [untrained_row(song, f"kinematic_plan{v}", fingering, baseline,
                           trained_on=f"no training (plan {v}, the shipped {what}'s base)")
             for (v, fingering), what in sorted(wanted.items()) if v != kinematic.PLAN.version]
@@ -239,10 +242,11 @@ def render(data) -> str:
         verdict = velocity_verdict(rows)
         if verdict:
             lines += ["", verdict]
-        residual_note = residual_on_kinematic_note(songs.load(song), rows)
+        score = songs.load(song)
+        residual_note = residual_on_kinematic_note(score, rows)
         if residual_note:
             lines += ["", residual_note]
-        rehearsal_line = rehearsal_note(songs.load(song), rows, block["sweeps"])
+        rehearsal_line = rehearsal_note(score, rows, block["sweeps"])
         if rehearsal_line:
             lines += ["", rehearsal_line]
         if any(r["relative"] for r in rows):
