@@ -36,9 +36,10 @@ rollout: setup
 
 # One worker per core (pytest-xdist), each test file kept on one worker (module fixtures:
 # one studio, one browser); the longest files are dispatched first (tests/conftest.py).
-# Each worker computes on one thread (torch, BLAS): one worker per core already fills the
-# machine, and two threads per worker made every training test share its cores with the
-# other worker's. The audio metrics run on one BLAS thread in any case (RESULTS.md is
+# Each worker computes on one thread (torch, BLAS), and so does each training run a test
+# starts (`cantabile train` honours OMP_NUM_THREADS): one worker per core already fills the
+# machine, and threads waiting on the core the other worker holds made a run's updates
+# about three times slower. The audio metrics run on one BLAS thread in any case (RESULTS.md is
 # checked exactly: `metrics.audio_metrics`).
 PYTEST := $(PY) -m pytest -q -n auto --dist loadfile --no-loadscope-reorder
 test test-all: export OMP_NUM_THREADS := 1

@@ -110,11 +110,17 @@ def notes_added(config: dict) -> int:
     return sum("to" in change and change.get("from") is None for change in _search_changes(config))
 
 
+def place_is_moved(place: float) -> bool:
+    """Whether a chord's place (m, the sum of the search's moves for it) is off the plan's:
+    moves of -1 and +1 cm add up to 0 only within float rounding."""
+    return abs(place) > 1e-9
+
+
 def places_moved(config: dict) -> int:
     """How many chords a rehearsal's search moved its hand's place for (`kinematic.Rehearsal.places`):
     each chord's last change is its place, and one the search moved back to 0 is not moved."""
     last = {(change["hand"], change["onset"]): change["place"] for change in _search_changes(config) if "place" in change}
-    return sum(abs(place) > 1e-9 for place in last.values())
+    return sum(place_is_moved(place) for place in last.values())
 
 
 def strikes_retimed(config: dict) -> int:

@@ -18,10 +18,6 @@ pytestmark = pytest.mark.slow  # see pyproject.toml: `make test` leaves these ou
 STEPS, WARMUP = 88, 20
 BASE_STEPS = round(STEPS * 8 / 11)  # 64: the baseline snapshots its base at 8/11
 RESIDUAL_STEPS = STEPS - BASE_STEPS  # 24: a residual trains the rest
-# Each training run on one thread (`cantabile train` honours OMP_NUM_THREADS): the other
-# pytest worker holds the other core, and threads waiting on it made the updates about
-# three times slower.
-ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +57,7 @@ def finished(out):
 @pytest.fixture(scope="module")
 def local_sweep(two_songs, tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep-local")
-    r = subprocess.run(sweep_cmd(two_songs, out), capture_output=True, text=True, env=ENV, timeout=1500)
+    r = subprocess.run(sweep_cmd(two_songs, out), capture_output=True, text=True, timeout=1500)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     return out, r.stdout
 
@@ -74,14 +70,14 @@ def test_local_sweep_runs_the_plan_and_reports(local_sweep):
     assert base["steps"] == BASE_STEPS
     res = checkpoints.load_checkpoint(out / "runs/etude/residual_e2e/seed0").config
     assert res["residual"]["base"]["path"].endswith("runs/etude/e2e/seed0/base")
-    r = subprocess.run([sys.executable, "-m", "cantabile_core.cli", "report", str(out), "--json"], capture_output=True, text=True, env=ENV, timeout=600)
+    r = subprocess.run([sys.executable, "-m", "cantabile_core.cli", "report", str(out), "--json"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     tables = json.loads(r.stdout)
     assert [e["method"] for e in tables["main"]] == list(sweep.METHODS)
     assert tables["songs"] == ["etude", "twinkle"] and len(tables["per_song"]) == 8
     assert all(set(e) >= {"tau_4", "tau_8", "tau_12", "tau_15"} for e in tables["tau"])
     assert (out / "velocity_f1_per_song.png").read_bytes()[:4] == b"\x89PNG"
-    text = subprocess.run([sys.executable, "-m", "cantabile_core.cli", "report", str(out)], capture_output=True, text=True, env=ENV, timeout=600).stdout
+    text = subprocess.run([sys.executable, "-m", "cantabile_core.cli", "report", str(out)], capture_output=True, text=True, timeout=600).stdout
     csv = text.split("Per-song rows (CSV):\n", 1)[1].split("\n\n", 1)[0].splitlines()
     assert csv[0].startswith("song,method,note_f1") and len(csv) == 9
 
@@ -91,7 +87,7 @@ def test_ray_backend_produces_the_same_checkpoints(local_sweep, two_songs, tmp_p
     out = tmp_path / "sweep-ray"
     # no --address: the sweep starts a real local Ray instance; one song (the short uploaded
     # one), its four methods and the residuals' dependencies on their bases, to keep the suite's time
-    r = subprocess.run(sweep_cmd(two_songs[1:], out, "ray"), capture_output=True, text=True, env=ENV, timeout=1500)
+    r = subprocess.run(sweep_cmd(two_songs[1:], out, "ray"), capture_output=True, text=True, timeout=1500)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert finished(out) == [run for run in finished(local_sweep[0]) if run.startswith("runs/etude/")]
     assert len(finished(out)) == 4
@@ -99,7 +95,7 @@ def test_ray_backend_produces_the_same_checkpoints(local_sweep, two_songs, tmp_p
 
 def test_killed_sweep_resumes_without_redoing_finished_runs(two_songs, tmp_path):
     out = tmp_path / "sweep-kill"
-    proc = subprocess.Popen(sweep_cmd(two_songs[1:], out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV, start_new_session=True)
+    proc = subprocess.Popen(sweep_cmd(two_songs[1:], out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 900
     while time.time() < deadline and len(finished(out)) < 1:
         time.sleep(1)
@@ -108,7 +104,7 @@ def test_killed_sweep_resumes_without_redoing_finished_runs(two_songs, tmp_path)
     done_before = finished(out)
     assert done_before, "the first run should finish before the kill"
     stamps = {d: (out / d / "policy.safetensors").stat().st_mtime_ns for d in done_before}
-    r = subprocess.run(sweep_cmd(two_songs[1:], out), capture_output=True, text=True, env=ENV, timeout=1500)
+    r = subprocess.run(sweep_cmd(two_songs[1:], out), capture_output=True, text=True, timeout=1500)
     assert r.returncode == 0, r.stdout[-3000:]
     assert len(finished(out)) == 4
     assert all((out / d / "policy.safetensors").stat().st_mtime_ns == stamps[d] for d in done_before)

@@ -121,7 +121,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_rehearse(args) -> int:
-    from cantabile_core import rehearsal  # MuJoCo: 4 s
+    from cantabile_core import checkpoints, rehearsal  # MuJoCo: 4 s
 
     song = load_song(args.song)
     try:
@@ -146,7 +146,7 @@ def cmd_rehearse(args) -> int:
         if args.quiet:
             return
         if "place" in change:
-            moved_to = (f"moved {change['place'] * 100:+.0f} cm" if abs(change["place"]) > 1e-9
+            moved_to = (f"moved {change['place'] * 100:+.0f} cm" if checkpoints.place_is_moved(change["place"])
                         else "moved back to the plan's")  # a place is the chord's sum of moves
             what = (f"the {('right', 'left')[change['hand']]} hand's place for key {change['key']} at step "
                     f"{change['onset']} {moved_to}")
