@@ -164,6 +164,13 @@ class Plan:
     # (`fingering.plan_hand`); the stroke then ends there. None: a held key binds its
     # finger to the written release.
     let_go: Optional[int] = None
+    # Added in plan 10. m across the keys: the right forearm's path is held back, by up to
+    # this much, to stay `FOREARM_CLEARANCE` clear of the left's, and the right wrist turns
+    # toward the thumb to bring the fingers the rest of the way (`WRIST_SHIFT` at its limit;
+    # the fingertips' own sideways reach adds to it); the fingering planned for the labels'
+    # hands (`refingered`) counts only the overlap beyond it. None: the forearm goes to the
+    # chord's place, and a right hand planned into the left one is stopped short by it.
+    wrist_reach: Optional[float] = None
 
     def fingerprint_text(self) -> str:
         """The settings as the residual fingerprint hashes them: each under its name in
@@ -216,6 +223,17 @@ PLANS[8] = dataclasses.replace(PLANS[7], version=8, black_press_x=0.03)
 # in plan 8, and so does twinkle. 1 step played as 2 on nocturne, and lower on Clair de Lune
 # (0.777 / 0.454); on nocturne refingered 3 played as 2 and 4 0.703 / 0.517 (README).
 PLANS[9] = dataclasses.replace(PLANS[8], version=9, let_go=2)
+# 10: plan 9, and the right forearm is held clear of the left one, the wrist turned toward
+# the thumb to reach the rest, and the fingering for this hand may plan the right hand's
+# place up to 4 cm nearer the left than the forearms allow (`wrist_reach`). Means over c =
+# 0.8-1.2, uncorrected, Note F1 / Onset F1 / Velocity F1: Clair de Lune refingered 0.789 /
+# 0.456 / 0.184 -> 0.844 / 0.466 / 0.189 (69 of 79 notes played at c = 1, not 52; the
+# forearms touch in no step), with its labels hidden 0.629 / 0.275 / 0.093 -> 0.666 / 0.228 /
+# 0.095, nocturne with its labels hidden 0.681 / 0.512 / 0.214 -> 0.693 / 0.526 / 0.234,
+# Clair de Lune labelled 0.702 / 0.631 / 0.254 -> 0.697 / 0.631 / 0.265; nocturne refingered
+# and labelled, and twinkle, play as on plan 9. 2.5, 3, 3.5 and 4.5 cm gave Clair de Lune
+# refingered 0.829, 0.821, 0.821 and 0.818 Note F1 (README).
+PLANS[10] = dataclasses.replace(PLANS[9], version=10, wrist_reach=0.04)
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
 
@@ -647,6 +665,10 @@ FINGERINGS = ("auto", "labels", "refingered", "ot")
 # other (measured: 0.1487-0.1495 m at contact in Clair de Lune's labelled performance,
 # never nearer), and a hand stopped there misses its keys; planned hands keep 5 mm more.
 FOREARM_CLEARANCE = 0.155
+# m: the index to little fingertips move this far toward the other hand, the forearm
+# still, when the wrist turns toward the thumb from straight to its limit (WRJ2 +0.17
+# rad; 2.5-2.6 cm, the thumb's 1.2, measured on the nominal posture).
+WRIST_SHIFT = 0.025
 
 
 class KinematicPianist:
@@ -700,6 +722,9 @@ class KinematicPianist:
         self.forearm_plan = self._plan_forearm(targets.steps)
         """(hand, step, [tx, ty]): where each hand's forearm should be at each step (`_plan_forearm`)"""
         self._nominal = [self._nominal_posture(ik) for ik in self.ik]
+        self._wrj2 = [a.name.split("_A_")[-1] for a in self.ik[0].hand.actuators].index("WRJ2")
+        # Per step, the right wrist's turn toward the thumb (rad, added to its posture).
+        self._wrist_turn = self._keep_right_clear() if self.plan.wrist_reach is not None else None
         # The slide servo over one control step, x(t + dt) = Phi x(t) + Gamma u: its gain
         # (300 N/m), the joint's damping (67.5 N s/m) and the mass it moves (the forearm
         # and hand, ~3.8 kg, read from the mass matrix): critically damped, 0.11 s.
@@ -807,8 +832,9 @@ class KinematicPianist:
         out). A score's fingering is written for a human hand: on nocturne the labels give
         9 notes to a thumb on a black key and ask 47 strokes of a fingertip beyond its reach.
         The left hand is planned first (its leaps are the longer), then the right hand kept
-        `FOREARM_CLEARANCE` clear of the left's path (`fingering.COLLIDE`): fingered freely,
-        Clair de Lune's hands would be planned into each other in 679 of its 748 steps."""
+        `FOREARM_CLEARANCE` clear of the left's path (`fingering.COLLIDE`), less what its
+        wrist makes up from plan 10 (`Plan.wrist_reach`): fingered freely, Clair de Lune's
+        hands would be planned into each other in 679 of its 748 steps."""
         if self.plan.finger_reach is None:
             raise ValueError(f"plan {self.plan.version} has no fingering for this hand (finger_reach); "
                              f"refingered needs plan 4 or later")
@@ -821,14 +847,34 @@ class KinematicPianist:
             model = hand_model(self.press_offsets, hand, self.plan.finger_reach)
             keep_clear = None
             if hand == 0:  # the right hand's place (its shift) stays clear of the left forearm's path
-                left = (self._plan_forearm(targets.steps, strokes)[1, :, 0] - self.rest_tx[1]) * self.tx_sign[1]
-                limit = left + self.rest_forearm_y[1] + FOREARM_CLEARANCE - self.rest_forearm_y[0]
-                keep_clear = (limit, 1)
+                limit = self._clear_of_left(self._plan_forearm(targets.steps, strokes))
+                keep_clear = (limit - (self.plan.wrist_reach or 0.0), 1)
             planned = fingering_lib.plan_hand(notes, key_y, self.key_is_black, model, keep_clear=keep_clear,
                                               let_go=self.plan.let_go)
             strokes += [Stroke(5 * hand + f, s.key, s.onset, release, s.velocity)
                         for s, f, release in zip(mine, planned.fingers, planned.releases) if f is not None]
         return sorted(strokes, key=lambda s: (s.onset, s.key))
+
+    def _keep_right_clear(self) -> np.ndarray:
+        """Holds the right forearm's planned path `FOREARM_CLEARANCE` clear of the left's
+        (plan 10), by at most `wrist_reach`, and returns per step how far to turn the right wrist
+        toward the thumb (WRJ2, rad) to bring its fingers the rest of the way: the share of
+        `WRIST_SHIFT` the forearm was held back, of the turn to the joint's limit."""
+        ik = self.ik[0]
+        shift = (self.forearm_plan[0, :, 0] - self.rest_tx[0]) * self.tx_sign[0]
+        # By at most `wrist_reach`: held back as far as the clearance asks, Clair de Lune with
+        # its labels hidden (no clearance in its plan) lost Note F1 at c = 1 (0.614 -> 0.585; 0.660 so).
+        clear = np.clip(self._clear_of_left(self.forearm_plan), shift, shift + self.plan.wrist_reach)
+        self.forearm_plan[0, :, 0] = np.clip(self.rest_tx[0] + self.tx_sign[0] * clear,
+                                             ik.low[ik.forearm_tx], ik.high[ik.forearm_tx])
+        wrist = self._wrj2
+        return np.clip((clear - shift) / WRIST_SHIFT, 0.0, 1.0) * (ik.high[wrist] - self._nominal[0][wrist])
+
+    def _clear_of_left(self, forearm_plan: np.ndarray) -> np.ndarray:
+        """Per step, the least shift of the right hand that keeps its forearm
+        `FOREARM_CLEARANCE` clear of the left's on `forearm_plan`'s path."""
+        left = (forearm_plan[1, :, 0] - self.rest_tx[1]) * self.tx_sign[1]
+        return left + self.rest_forearm_y[1] + FOREARM_CLEARANCE - self.rest_forearm_y[0]
 
     def _plan_forearm(self, steps: int, strokes: Optional[Sequence[Stroke]] = None) -> np.ndarray:
         """(2, steps, 2): where each hand's forearm (tx, ty) should be at each step (after
@@ -1056,6 +1102,8 @@ class KinematicPianist:
             q[slides] = self._slide_prediction(actual[slides], velocity, command)
             ik.set(data.qpos, q)
             posture = self._nominal[hand].copy()
+            if hand == 0 and self._wrist_turn is not None:  # the wrist reaches where the forearm was held back
+                posture[self._wrj2] += self._wrist_turn[min(t, len(self._wrist_turn) - 1)]
             posture[[ik.forearm_tx, ik.forearm_ty]] = q[[ik.forearm_tx, ik.forearm_ty]]
             pw = np.full(ik.n, self.plan.posture_weight)
             pw[[ik.forearm_tx, ik.forearm_ty]] = self.plan.fixed_weight

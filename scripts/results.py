@@ -8,11 +8,14 @@ evaluation and checks it reproduces the embedded JSON exactly.
 """
 
 import argparse
+import hashlib
 import json
 import re
 import platform
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from cantabile_core import checkpoints, evaluation, kinematic, metrics, protocols, rehearsal, rollout, songs
 from cantabile_core import constants as C
@@ -24,6 +27,7 @@ ORDER = ("robopianist", "e2e", "residual_rp", "residual_e2e", "e2e_ir", "e2e_ot"
 SWEPT = ("residual_kinematic", rehearsal.METHOD)  # shipped policies whose intensity sweep is reported
 KINEMATIC_SWEEP_SONGS = ("twinkle", "clair_de_lune", "nocturne")  # 11 rollouts each
 FINGERING_BIN = 10_000  # steps per bin of the discovered-fingering reward curve
+PROBE_STEPS = 20  # of each trained policy's rollout, hashed (`policy_probe`)
 
 
 def shipped():
@@ -93,7 +97,30 @@ def earlier_base_rows(song, configs, baseline):
 
 def made_on() -> dict:
     """The machine kind and Python the numbers are made with (the float kernels differ between them)."""
-    return {"machine": platform.machine(), "python": platform.python_version(), **hardware.arithmetic_kind()}
+    return {"machine": platform.machine(), "python": platform.python_version(), **hardware.arithmetic_kind(),
+            "policy_probe": policy_probe()}
+
+
+def policy_probe() -> str:
+    """What torch computes on this machine for each shipped trained policy's first
+    `PROBE_STEPS` actions on its song, hashed. Two 2-core AMD EPYC VMs whose torch both dispatch to AVX512 kernels
+    rolled nocturne's RoboPianist-reward policy out to Note F1 0.343 and 0.346: the model name
+    and the kernels do not say whether a machine computes a network to the last bit as
+    another does, and the contact dynamics amplify that bit into other notes. The first
+    actions do."""
+    digest = hashlib.sha256()
+    for song_name, dirs in shipped().items():
+        song = songs.load(song_name)
+        for directory in dirs:
+            if directory.name == rehearsal.METHOD:
+                continue  # the kinematic pianist: no torch in it
+            env, policy = rollout.build_policy(directory, song)
+            observation = env.reset()
+            for _ in range(PROBE_STEPS):
+                action = np.asarray(policy(observation), dtype=np.float32)
+                digest.update(action.tobytes())
+                observation = env.step(action).observation
+    return digest.hexdigest()[:16]
 
 
 def collect(only=None, kept=None):
@@ -220,9 +247,10 @@ def render(data) -> str:
         "every row is one deterministic rollout (mean action, seed-0 initial state) scored by",
         "`cantabile eval --song SONG --checkpoints ... --tau 4 8 12 15`. `tests/test_results.py`",
         "re-runs it and checks the numbers below are reproduced exactly: the kinematic pianist's rows",
-        "(MuJoCo and NumPy) on any machine, a trained policy's on a CPU of the model and torch kernels",
-        "named here. Elsewhere torch's matmuls round differently, the contact dynamics amplify it,",
-        "and a trained policy's Note F1 is checked to within 0.05.",
+        "(MuJoCo and NumPy) on any machine, a trained policy's on one whose torch computes the shipped",
+        "networks' first actions bit for bit as this one did (the embedded `policy_probe`). Elsewhere",
+        "torch's matmuls round differently, the contact dynamics amplify it, and a trained policy's",
+        "Note F1 is checked to within 0.05.",
         "",
         f"Evaluated on {data['machine']}{_cpu(data)}, Python {data['python']}. Each row's \"trained on\" column is the machine its",
         "checkpoint recorded. Checkpoints saved before the trainer recorded its host give only the device;",

@@ -234,6 +234,28 @@ def test_a_chord_place_counts_the_keys_its_hand_still_holds():
     assert abs(tx(shift([added])) - plan[added.onset]) > 0.005
 
 
+def test_the_right_forearm_stays_clear_of_the_left_and_the_wrist_reaches_the_rest():
+    # The left index holds C4 (key 39) from 0.5 s; the right index adds E4 (key 43) at 1 s,
+    # two white keys above: placed under the index, the right forearm would come within
+    # 0.113 m of the left one, where the forearms touch (0.149 m) and stop each other.
+    song = tiny_song([(60, 0.5, 2.5, 64, 6), (64, 1.0, 2.5, 64, 1)])
+    gaps, down = {}, {}
+    for version in (9, 10):
+        env = CantabileEnv(song, TaskConfig())
+        env.reset()
+        pianist = kinematic.KinematicPianist(env, plan=kinematic.PLANS[version])
+        right, left = (pianist.rest_forearm_y[h] + pianist.tx_sign[h] * (pianist.forearm_plan[h, :, 0] - pianist.rest_tx[h])
+                       for h in (0, 1))
+        gaps[version] = float(np.min(right[20:50] - left[20:50]))
+        down[version] = int(rollout.rollout(env, pianist).key_states[20:50, 43].sum())
+    assert gaps[9] < 0.149 and down[9] == 0  # stopped by the left forearm, the key never goes down
+    # held back (plan 10) by as much as the wrist makes up (`wrist_reach`), past where they touch
+    assert gaps[10] == pytest.approx(gaps[9] + kinematic.PLANS[10].wrist_reach) and gaps[10] > 0.149
+    turn = pianist._wrist_turn[20:50]
+    assert np.all(turn > 0) and np.all(turn <= pianist.ik[0].high[pianist._wrj2] + 1e-9)  # the wrist turns toward the thumb
+    assert down[10] >= 15  # of its 30 frames
+
+
 def test_the_failure_breakdown_accounts_for_every_note():
     diagnose_kinematic = script("diagnose_kinematic")
 

@@ -1,5 +1,6 @@
 """The shipped checkpoints load, and `cantabile eval` reproduces RESULTS.md exactly."""
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -32,9 +33,14 @@ def test_every_shipped_checkpoint_is_in_results_and_loads():
         assert (ROOT / path / "policy.safetensors").stat().st_size < 10 * 2**20
 
 
+@functools.lru_cache(maxsize=None)
+def probe_here() -> str:
+    return results_script().policy_probe()
+
+
 def same_arithmetic(data) -> bool:
     """Whether this machine rolls a trained policy out as the one that wrote RESULTS.md did."""
-    here = hardware.arithmetic_kind()
+    here = {**hardware.arithmetic_kind(), "policy_probe": probe_here()}
     return all(data.get(key) == here[key] for key in here)
 
 
