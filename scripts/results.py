@@ -103,11 +103,11 @@ def made_on() -> dict:
 
 def policy_probe() -> str:
     """What torch computes on this machine for each shipped trained policy's first
-    `PROBE_STEPS` actions on its song, hashed. Two 2-core AMD EPYC VMs whose torch both dispatch to AVX512 kernels
-    rolled nocturne's RoboPianist-reward policy out to Note F1 0.343 and 0.346: the model name
-    and the kernels do not say whether a machine computes a network to the last bit as
-    another does, and the contact dynamics amplify that bit into other notes. The first
-    actions do."""
+    `PROBE_STEPS` actions on its song, hashed. Two 2-core AMD EPYC VMs, torch dispatching
+    to AVX512 kernels on both, rolled nocturne's RoboPianist-reward policy out to Note F1
+    0.343 and 0.346: the CPU's model name and the kernels do not tell whether a machine
+    computes a network to the last bit as another does (the contact dynamics amplify that
+    bit into other notes), and the actions themselves do."""
     digest = hashlib.sha256()
     for song_name, dirs in shipped().items():
         song = songs.load(song_name)
