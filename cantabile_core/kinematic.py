@@ -232,7 +232,7 @@ PLANS[9] = dataclasses.replace(PLANS[8], version=9, let_go=2)
 # 0.095, nocturne with its labels hidden 0.681 / 0.512 / 0.214 -> 0.693 / 0.526 / 0.234,
 # Clair de Lune labelled 0.702 / 0.631 / 0.254 -> 0.697 / 0.631 / 0.265; nocturne refingered
 # and labelled, and twinkle, play as on plan 9. 2.5, 3, 3.5 and 4.5 cm gave Clair de Lune
-# refingered 0.829, 0.821, 0.821 and 0.818 Note F1 (README).
+# refingered 0.820, 0.812, 0.817 and 0.820 Note F1 (README).
 PLANS[10] = dataclasses.replace(PLANS[9], version=10, wrist_reach=0.04)
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
