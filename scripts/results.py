@@ -97,8 +97,13 @@ def earlier_base_rows(song, configs, baseline):
 
 def made_on() -> dict:
     """The machine kind and Python the numbers are made with (the float kernels differ between them)."""
-    return {"machine": platform.machine(), "python": platform.python_version(), **hardware.arithmetic_kind(),
-            "policy_probe": policy_probe()}
+    return {"machine": platform.machine(), "python": platform.python_version(), **arithmetic()}
+
+
+def arithmetic() -> dict:
+    """What decides whether this machine rolls the trained policies out to RESULTS.md's last
+    digit: the CPU and torch's kernels (`hardware.arithmetic_kind`), and `policy_probe`."""
+    return {**hardware.arithmetic_kind(), "policy_probe": policy_probe()}
 
 
 def policy_probe() -> str:
@@ -123,10 +128,10 @@ def policy_probe() -> str:
     return digest.hexdigest()[:16]
 
 
-def collect(only=None, kept=None):
-    """Every song's rows and sweeps; with `only`, just those songs are evaluated, the others'
-    numbers are taken from `kept` (RESULTS.md's embedded ones)."""
-    data = {"songs": {}, **made_on()}
+def collect(made: dict, only=None, kept=None):
+    """Every song's rows and sweeps, made on `made` (`made_on()`); with `only`, just those
+    songs are evaluated, the others' numbers are taken from `kept` (RESULTS.md's embedded ones)."""
+    data = {"songs": {}, **made}
     checkpointed = shipped()
     for song_name in sorted(set(checkpointed) | set(songs.BUNDLED)):
         if only is not None and song_name not in only:
@@ -451,13 +456,13 @@ def main(argv=None) -> None:
     if args.render_only:
         data = embedded_numbers()
     elif args.songs:
-        kept = embedded_numbers()
-        if {k: v for k, v in kept.items() if k != "songs"} != made_on():
+        kept, made = embedded_numbers(), made_on()  # the probe rolls every trained policy out: once
+        if {k: v for k, v in kept.items() if k != "songs"} != made:
             raise SystemExit("RESULTS.md's numbers were made on another machine kind or Python: run "
                              "python scripts/results.py without --songs")
-        data = collect(only=set(args.songs), kept=kept)
+        data = collect(made, only=set(args.songs), kept=kept)
     else:
-        data = collect()
+        data = collect(made_on())
     atomic_write_bytes(ROOT / "RESULTS.md", render(data).encode())
     print(f"wrote {ROOT / 'RESULTS.md'}")
     for song, scores in note_f1_scores(data).items():

@@ -9,7 +9,6 @@ import pytest
 
 from cantabile_core import checkpoints, evaluation, rehearsal, songs
 from cantabile_core import constants as C
-from cantabile_core.rl import hardware
 from conftest import embedded
 
 pytestmark = pytest.mark.slow  # see pyproject.toml: `make test` leaves these out
@@ -34,13 +33,13 @@ def test_every_shipped_checkpoint_is_in_results_and_loads():
 
 
 @functools.lru_cache(maxsize=None)
-def probe_here() -> str:
-    return results_script().policy_probe()
+def arithmetic_here() -> dict:
+    return results_script().arithmetic()  # the probe rolls every trained policy out: once per module
 
 
 def same_arithmetic(data) -> bool:
     """Whether this machine rolls a trained policy out as the one that wrote RESULTS.md did."""
-    here = {**hardware.arithmetic_kind(), "policy_probe": probe_here()}
+    here = arithmetic_here()
     return all(data.get(key) == here[key] for key in here)
 
 
