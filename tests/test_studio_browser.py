@@ -560,6 +560,41 @@ def test_velocity_response_to_intensity(page, studio, artifacts_dir):
     assert high["mean_velocity_matched"] > low["mean_velocity_matched"], windows
 
 
+def test_a_slow_reply_does_not_rewind_a_finished_song(page, studio):
+    """A reply to /api/state that is held up until the stream has pushed the song's finish
+    is older than what the page shows: the page keeps the finish. (The stream sends only
+    changes, so a finished song would otherwise show the stale step for good; CI once saw
+    "step 455 / 748" after the finish on a loaded machine.)"""
+    restart(page, studio)
+    assert page.evaluate("view.streaming"), "the page is polling, not following the stream"
+    # The page's next /api/state reply, taken now, is handed to it only when the test says.
+    # (Not page.route: Playwright's interception holds back the stream's events too.)
+    page.evaluate("""() => {
+        const real = window.fetch;
+        window.heldReplies = [];
+        window.fetch = (url, init) => {
+            if (url !== "/api/state") return real(url, init);
+            window.fetch = real;
+            return real(url, init).then((r) => r.clone().json().then((s) => new Promise((release) =>
+                window.heldReplies.push({ state: s, release: () => release(r) }))));
+        };
+        void refreshState();
+    }""")
+    wait_until(lambda: page.evaluate("window.heldReplies.length"), 30, what="the studio to answer the page")
+    early = page.evaluate("window.heldReplies[0].state")
+    assert early["step"] < early["steps"] and not early["finished"], early
+    set_speed(page, studio, 4.0)
+    try:
+        wait_until(lambda: page.evaluate(f"view.state.generation === {early['generation']} && view.state.finished"),
+                   300, interval=0.5, what="the song to finish")
+        page.evaluate("window.heldReplies[0].release()")
+        page.wait_for_timeout(1000)  # let the late reply reach refreshState
+        assert "(finished" in page.inner_text("#progress"), page.inner_text("#progress")
+        assert page.evaluate("view.state.step") == early["steps"]
+    finally:
+        set_speed(page, studio, 1.0)
+
+
 def test_audio_renders_and_plays(page, studio):
     before = page.evaluate("[document.getElementById('audio-performance').src, document.getElementById('audio-reference').src]")
     page.click("#render")

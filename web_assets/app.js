@@ -49,8 +49,19 @@ function fillSelect(select, items, value) {
 async function refreshState() {
   const asked = performance.now();
   const s = await api("/api/state");
+  if (view.streaming && older(s, view.state)) return;  // a slow answer overtaken by a pushed state
   applyCatalog(s);
   applyState(s, asked);
+}
+
+// Whether state `s` was taken before `than`: an earlier performance (generations only grow)
+// or an earlier step of the same one. A reply to a poll sent before the song finished can
+// arrive after the stream has pushed the finish; showing it would rewind the page, and the
+// stream pushes only changes, so nothing would put it right. (Polling puts it right at the
+// next poll, and a restarted studio numbers its generations afresh, so polls are not checked.)
+function older(s, than) {
+  if (!than) return false;
+  return s.generation < than.generation || (s.generation === than.generation && s.step < than.step);
 }
 
 function applyCatalog(s) {
