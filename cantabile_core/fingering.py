@@ -77,12 +77,15 @@ def ot_reward(distances: Sequence[float]) -> float:
 # chooses each hand's fingers, and the notes it leaves out, to lose the fewest frames of
 # sounding keys: a beam search over the hand's chords with the cost, in frames (steps),
 #
-#   cost = sum_{n left out} frames(n) + MISS_FRACTION * sum_{n: |dev(n)| > reach} frames(n)
+#   cost = sum_{n left out} frames(n) + sum_n lost(finger(n), |dev(n)|) frames(n)
 #          + MOVE * sum_i |place_i - place_{i-1}|  [+ COLLIDE * sum_i overlap_i]
 #
 # where a chord's place (the hand's shift across the keys) is the mean of key y less finger
 # offset over the keys it sounds, its own and those still held (how the kinematic pianist
-# places its hand), and dev(n) is a key's distance from where its finger then sits. Given a
+# places its hand), dev(n) is a key's distance from where its finger then sits, and lost(f, d)
+# the share of a stroke's frames finger f loses d from its place: MISS_FRACTION beyond
+# `reach` (plans 4-10), or the finger's own curve (`HandModel.misses`, plan 11: a thumb
+# sounds next to nothing beyond 1 cm, the other fingers most strokes to 2 cm). Given a
 # `let_go` (plan 9 on), a plan may also let held keys go at a chord, `let_go` steps before
 # it, and pays the frames each loses: a held key otherwise binds its finger, and the order
 # of the fingers beside it, to the end of its note, and the planner left out a chord's
@@ -109,15 +112,31 @@ class HandNote:
     release: int
 
 
+Curve = Tuple[Tuple[float, float], ...]  # (distance across the keys in m, share of the frames lost), distance rising
+
+
 @dataclass(frozen=True)
 class HandModel:
     """What one hand can play: each finger's place across the keys on the hand (y, m,
     thumb..little), how far across the keys a fingertip reaches from it, and the fingers
-    that cannot press a black key."""
+    that cannot press a black key.
+
+    `misses` (None: MISS_FRACTION beyond `reach` for every finger): per finger, the share
+    of a stroke's frames lost at its distance from the finger's place, interpolated
+    linearly between the curve's points (none lost before the first, the last's beyond)."""
 
     offsets: Tuple[float, ...]
     reach: float
     no_black: Tuple[int, ...] = ()
+    misses: Optional[Tuple[Curve, ...]] = None
+
+    def lost(self, finger: int, distance: float) -> float:
+        """The share of a stroke's frames its finger loses `distance` (m, either way) across
+        the keys from its place."""
+        if self.misses is None:
+            return MISS_FRACTION if abs(distance) > self.reach else 0.0
+        points = self.misses[finger]
+        return float(np.interp(abs(distance), [d for d, _ in points], [share for _, share in points], left=0.0))
 
 
 def _chords(notes: Sequence[HandNote], key_y: np.ndarray) -> List[Tuple[int, List[int]]]:
@@ -198,8 +217,12 @@ def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarra
                             if any(y[a] >= y[b] for (a, _), (b, _) in zip(ordered, ordered[1:])):
                                 continue  # a new finger would cross one still holding its key
                             here = sum(y[i] - offsets[f] for i, f in sounding) / len(sounding)
-                            far = sum(frames[i] for i, f in pairs if abs(y[i] - offsets[f] - here) > hand.reach)
-                            c = cost + left_out + MISS_FRACTION * far + MOVE * abs(here - place)
+                            if hand.misses is None:  # as plans 4-10 planned, to the last bit
+                                far = sum(frames[i] for i, f in pairs if abs(y[i] - offsets[f] - here) > hand.reach)
+                                c = cost + left_out + MISS_FRACTION * far + MOVE * abs(here - place)
+                            else:
+                                far = sum(frames[i] * hand.lost(f, y[i] - offsets[f] - here) for i, f in pairs)
+                                c = cost + left_out + far + MOVE * abs(here - place)
                             if keep_clear is not None:
                                 c += COLLIDE * max(0.0, side * (nearest - here))
                             key = (round(here, 3), tuple(sorted(sounding)))

@@ -171,6 +171,12 @@ class Plan:
     # hands (`refingered`) counts only the overlap beyond it. None: the forearm goes to the
     # chord's place, and a right hand planned into the left one is stopped short by it.
     wrist_reach: Optional[float] = None
+    # Added in plan 11. The fingering for this hand (`refingered`, and a score without
+    # labels) weighs a stroke by how far its key lies across the keys from its finger's
+    # place on the hand: (thumb, each other finger) curves of (distance m, share of the
+    # stroke's frames lost), `fingering.HandModel.misses`. None: `finger_reach` for every
+    # finger, and MISS_FRACTION of the frames beyond it.
+    miss_curves: Optional[Tuple[fingering_lib.Curve, fingering_lib.Curve]] = None
 
     def fingerprint_text(self) -> str:
         """The settings as the residual fingerprint hashes them: each under its name in
@@ -234,6 +240,23 @@ PLANS[9] = dataclasses.replace(PLANS[8], version=9, let_go=2)
 # and labelled, and twinkle, play as on plan 9. 2.5, 3, 3.5 and 4.5 cm gave Clair de Lune
 # refingered 0.820, 0.812, 0.817 and 0.820 Note F1 (README).
 PLANS[10] = dataclasses.replace(PLANS[9], version=10, wrist_reach=0.04)
+# 11: plan 10, and the fingering for this hand weighs each stroke by how often a finger
+# sounds a key that far across the keys from its place (`miss_curves`), not 65% of its
+# frames lost beyond 1.5 cm for every finger. On plan 10 a thumb sounded 1 of 29 strokes
+# more than 1 cm off its place, the other fingers 86% to 2 cm, 70% to 2.5 cm and 22-40%
+# beyond (`python scripts/reach_curve.py`; nocturne refingered's 12 strokes beyond 1.5 cm
+# were all its left hand's two-note chords a sixth or a seventh wide, 2.7-4.3 cm off each
+# side, and 1 of them sounded). The fingers' curve as measured
+# (none lost to 2 cm) played Clair de Lune refingered 0.752, not 0.844: the strokes measured
+# there were the few the planner let through, so theirs starts at 1.5 cm, graded. Means over
+# c = 0.8-1.2, uncorrected, Note F1 / Onset F1 / Velocity F1: nocturne refingered 0.701 /
+# 0.520 / 0.248 -> 0.741 / 0.528 / 0.221, with its labels hidden 0.693 / 0.526 / 0.234 ->
+# 0.728 / 0.525 / 0.236, twinkle (both) 0.893 / 0.707 / 0.365 -> 0.914 / 0.768 / 0.371, Clair
+# de Lune refingered 0.844 / 0.466 / 0.189 -> 0.837 / 0.480 / 0.200, with its labels hidden
+# 0.666 / 0.228 / 0.095 -> 0.649 / 0.248 / 0.099; labelled scores play as on plan 10 (README).
+PLANS[11] = dataclasses.replace(PLANS[10], version=11, miss_curves=(
+    ((0.01, 0.0), (0.0125, 0.8), (0.02, 1.0)),  # the thumb
+    ((0.015, 0.0), (0.0175, 0.5), (0.02, 0.65), (0.03, 0.7), (0.05, 0.8))))  # the other fingers
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
 
@@ -420,14 +443,18 @@ def strokes_discovered(targets, key_positions: np.ndarray, rest_tips: np.ndarray
     return sorted(strokes, key=lambda s: (s.onset, s.key))
 
 
-def hand_model(press_offsets: np.ndarray, hand: int, reach: float) -> fingering_lib.HandModel:
+def hand_model(press_offsets: np.ndarray, hand: int, reach: float,
+               miss_curves: Optional[Tuple[fingering_lib.Curve, fingering_lib.Curve]] = None) -> fingering_lib.HandModel:
     """What hand 0 (right) or 1 (left) can play, for the fingering planner: its fingers'
-    places across the keys (`press_offsets`' y), `reach` either side, no black key to the thumb."""
-    return fingering_lib.HandModel(tuple(press_offsets[5 * hand : 5 * hand + 5, 1]), reach, no_black=(0,))
+    places across the keys (`press_offsets`' y), `reach` either side (or, given `miss_curves`,
+    the thumb's curve and the other fingers'), no black key to the thumb."""
+    misses = None if miss_curves is None else (miss_curves[0],) + (miss_curves[1],) * 4
+    return fingering_lib.HandModel(tuple(press_offsets[5 * hand : 5 * hand + 5, 1]), reach, no_black=(0,), misses=misses)
 
 
 def strokes_planned(targets, key_positions: np.ndarray, key_black: np.ndarray, press_offsets: np.ndarray,
-                    reach: float, let_go: Optional[int] = None) -> List[Stroke]:
+                    reach: float, let_go: Optional[int] = None,
+                    miss_curves: Optional[Tuple[fingering_lib.Curve, fingering_lib.Curve]] = None) -> List[Stroke]:
     """Fingering planned for this hand model (`fingering.split_hands`, `fingering.plan_hand`):
     each note goes to a hand, then to the finger that loses the fewest frames of sounding
     keys, where a fingertip reaches `reach` across the keys from its place on the hand
@@ -440,7 +467,7 @@ def strokes_planned(targets, key_positions: np.ndarray, key_black: np.ndarray, p
     strokes = []
     for hand in (0, 1):
         mine = [n for n, h in zip(runs, hands) if h == hand]
-        model = hand_model(press_offsets, hand, reach)
+        model = hand_model(press_offsets, hand, reach, miss_curves)
         planned = fingering_lib.plan_hand(mine, key_y, key_black, model, let_go=let_go)
         for n, finger, release in zip(mine, planned.fingers, planned.releases):
             if finger is not None:
@@ -709,7 +736,7 @@ class KinematicPianist:
             self.strokes = self._strokes_refingered(targets)
         elif self.plan.finger_reach is not None:
             self.strokes = strokes_planned(targets, self.key_points, self.key_is_black, self.press_offsets,
-                                           self.plan.finger_reach, self.plan.let_go)
+                                           self.plan.finger_reach, self.plan.let_go, self.plan.miss_curves)
         else:
             self.strokes = strokes_discovered(targets, self.key_points, self.press_offsets)
         self.fingering_mode = mode
@@ -844,7 +871,7 @@ class KinematicPianist:
         for hand in (1, 0):
             mine = [s for s in labels if (s.finger >= 5) == bool(hand)]
             notes = [fingering_lib.HandNote(s.key, s.onset, s.release) for s in mine]
-            model = hand_model(self.press_offsets, hand, self.plan.finger_reach)
+            model = hand_model(self.press_offsets, hand, self.plan.finger_reach, self.plan.miss_curves)
             keep_clear = None
             if hand == 0:  # the right hand's place (its shift) stays clear of the left forearm's path
                 limit = self._clear_of_left(self._plan_forearm(targets.steps, strokes))

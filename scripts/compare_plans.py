@@ -19,6 +19,7 @@ song and fingering, beside the plans: how a residual is judged against its base.
 import argparse
 import ast
 import dataclasses
+import re
 import sys
 from pathlib import Path
 
@@ -32,11 +33,13 @@ METRICS = ("note_f1", "onset_f1", "velocity_f1")
 
 
 def variant(text: str) -> kinematic.Plan:
-    """'6:hold_to_release=2,hold_depth=0.03': kept plan 6 with those settings."""
+    """'6:hold_to_release=2,hold_depth=0.03': kept plan 6 with those settings (a value may be
+    a tuple: '11:miss_curves=(((0.01, 0), (0.02, 1)), ((0.02, 0), (0.03, 0.6)))')."""
     base, _, changes = text.partition(":")
     try:
         plan = kinematic.PLANS[int(base)]
-        settings = dict(item.split("=", 1) for item in changes.split(",")) if changes else {}
+        items = re.split(r",\s*(?=[a-z_]+\s*=)", changes) if changes else []  # the commas before a name=
+        settings = dict(item.split("=", 1) for item in items)
         return dataclasses.replace(plan, **{k.strip(): ast.literal_eval(v.strip()) for k, v in settings.items()})
     except (KeyError, ValueError, TypeError, SyntaxError) as error:
         names = ", ".join(f.name for f in dataclasses.fields(kinematic.Plan) if f.name != "version")

@@ -94,6 +94,7 @@ def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] 
     notes = collections.Counter()
     matched = set()
     reach = collections.Counter()  # (within REACH of the finger's place?, sounded within 2 steps?)
+    distances = []  # per stroke (thumbs on black keys aside): (finger, distance m, sounded within 2 steps?, share of its frames down)
     for stroke in pianist.strokes:
         offsets = [step - stroke.onset for step in by_key[stroke.key]]
         offset = min(offsets, key=abs, default=None)
@@ -111,6 +112,9 @@ def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] 
             place = pianist.finger_place(stroke.finger, stroke.onset)
             within = abs(pianist.key_points[stroke.key, 1] - place) <= REACH
             reach[(within, offset is not None and abs(offset) <= 2)] += 1
+            down = result.key_states[stroke.onset : stroke.release, stroke.key]
+            distances.append((stroke.finger, abs(float(pianist.key_points[stroke.key, 1] - place)),
+                              offset is not None and abs(offset) <= 2, float(down.mean()) if len(down) else 0.0))
         if outcome == "on time":
             notes[(outcome, "")] += 1
             continue
@@ -141,7 +145,7 @@ def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] 
             "extra": extra, "loudness": loudness, "intensity": intensity,
             "frames": lost_frames(pianist.strokes, env.task.targets.active, result.key_states, pianist.key_is_black),
             "contact_steps": int(np.sum(contact)), "steps": len(contact),
-            "strokes": len(pianist.strokes), "reach": reach, "written": len(kinematic.note_runs(env.task.targets.active))}
+            "strokes": len(pianist.strokes), "reach": reach, "distances": distances, "written": len(kinematic.note_runs(env.task.targets.active))}
 
 
 def lost_frames(strokes, written: np.ndarray, down: np.ndarray,

@@ -2,6 +2,7 @@
 `fingering.plan_hand`), on a few keys a centimetre apart: no simulator."""
 
 import numpy as np
+import pytest
 
 from cantabile_core import fingering
 from cantabile_core.fingering import HandModel, HandNote
@@ -87,3 +88,17 @@ def test_a_held_key_is_let_go_for_a_chord_that_needs_its_finger_only_when_the_pl
     # a key is never let go before the step after its onset
     late = [HandNote(2, 9, 31)] + notes[1:]
     assert fingering.plan_hand(late, KEY_Y, BLACK, HAND, let_go=2).releases[0] == 10
+
+
+def test_each_finger_is_weighed_by_how_far_it_reaches():
+    # keys 0 and 5, 10 cm apart: thumb and little finger (8 cm apart on the hand) play them
+    # from place 0.01, each 1 cm off its key; index and little, 6 cm apart, 2 cm off each
+    chord = [HandNote(0, 0, 10), HandNote(5, 0, 10)]
+    assert fingering.plan_hand(chord, KEY_Y, BLACK, HAND).fingers == [0, 4], "1 cm is within the 1.5 cm reach"
+    # a thumb that sounds nothing 7.5 mm off its place, fingers that reach 2.5 cm (plan 11's kind of curves)
+    thumb, finger = ((0.005, 0.0), (0.0075, 0.8)), ((0.025, 0.0), (0.03, 0.65))
+    curved = HandModel(HAND.offsets, HAND.reach, HAND.no_black, misses=(thumb,) + (finger,) * 4)
+    assert curved.lost(0, -0.01) == 0.8 and curved.lost(1, 0.01) == 0.0 and curved.lost(1, 0.0275) == pytest.approx(0.325)
+    assert curved.lost(2, 0.1) == 0.65, "beyond the last point, the last point's share"
+    assert HAND.lost(0, 0.01) == 0.0 and HAND.lost(0, 0.016) == fingering.MISS_FRACTION
+    assert fingering.plan_hand(chord, KEY_Y, BLACK, curved).fingers == [1, 4], "the index, not a thumb 1 cm off"

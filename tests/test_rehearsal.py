@@ -171,10 +171,10 @@ def test_settings_refuse_what_cannot_be_rehearsed():
 @pytest.fixture(scope="module")
 def rehearsed(tmp_path_factory):
     """Twinkle rehearsed at c = 1 for two performances (the second is the corrected one), on
-    its fingering as chosen (no search for fingers, no strike moved in time)."""
+    its labels (no choice of fingering, no search for fingers, no strike moved in time)."""
     song = songs.load("twinkle")
     settings = rehearsal.Settings(iterations=2, intensities=(1.0,), finger_passes=0)
-    result = rehearsal.rehearse(song, settings)
+    result = rehearsal.rehearse(song, settings, fingering="labels")
     directory = rehearsal.save(tmp_path_factory.mktemp("rehearsal") / "twinkle", song, result)
     return song, result, directory
 
@@ -219,8 +219,8 @@ def test_a_correction_moves_only_the_strikes_heard_beyond_the_tolerance(rehearse
 def test_a_rehearsal_checkpoint_replays_the_performance_it_kept(rehearsed):
     song, result, directory = rehearsed
     config = checkpoints.read_config(directory)
-    # two performances to choose the fingering (labels, refingered), two to rehearse it
-    assert config["method"] == rehearsal.METHOD and config["steps"] == result.env_steps == 4 * 158
+    # two performances to rehearse it (the fingering was given, not chosen by playing)
+    assert config["method"] == rehearsal.METHOD and config["steps"] == result.env_steps == 2 * 158
     assert config["rehearsal"]["base"]["kinematic"] == kinematic.fingerprint()
     env, policy = rollout.build_policy(directory, song, 1.0)
     assert isinstance(policy, kinematic.KinematicPianist) and policy.rehearsal is not None
@@ -232,16 +232,20 @@ def test_a_rehearsal_checkpoint_replays_the_performance_it_kept(rehearsed):
     assert [r["performance"] for r in logged] == [0, 1]
 
 
-def test_a_rehearsal_plays_with_the_fingering_that_scored_better_uncorrected(rehearsed):
-    song, result, directory = rehearsed
+def test_a_rehearsal_plays_with_the_fingering_that_scored_better_uncorrected(tmp_path):
+    song = songs.load("twinkle")
+    result = rehearsal.rehearse(song, rehearsal.Settings(iterations=1, intensities=(1.0,), finger_passes=0))
+    directory = rehearsal.save(tmp_path / "twinkle", song, result)
     tried = result.fingerings
     assert set(tried) == {"labels", "refingered"} and result.fingering == max(tried, key=tried.get)
-    # twinkle's labels fit the hand: they score 2.08 uncorrected at c = 1, refingered 2.00
-    assert result.fingering == "labels"
+    # on plan 11 twinkle refingered scores 2.096 uncorrected at c = 1, its labels 2.078 (on
+    # plan 10, whose fingering for this hand weighed every finger alike, 2.00 against 2.08)
+    assert result.fingering == "refingered" and result.env_steps == 3 * 158
     first = result.history[0]  # the same uncorrected performance the choice scored
-    assert tried["labels"] == pytest.approx(first["note_f1"] + first["onset_f1"] + first["velocity_f1"])
+    assert tried["refingered"] == pytest.approx(first["note_f1"] + first["onset_f1"] + first["velocity_f1"])
     config = checkpoints.read_config(directory)
-    assert config["fingering"] == "labels" and config["rehearsal"]["fingerings"] == {k: round(v, 4) for k, v in tried.items()}
+    assert config["fingering"] == "refingered"
+    assert config["rehearsal"]["fingerings"] == {k: round(v, 4) for k, v in tried.items()}
     # a rehearsal checkpoint replays with the fingering it chose
     assert checkpoints.rehearsed_fingering({**config, "fingering": "refingered"}) == "refingered"
     with pytest.raises(ValueError, match="unknown fingering 'thumbs'; valid: auto, labels, refingered, ot"):
@@ -352,8 +356,9 @@ def test_a_rehearsal_again_with_an_earlier_ones_fingers_plays_them_and_refuses_a
                                fingers_from=directory)
     assert np.array_equal(again.rehearsal.strokes, result.rehearsal.strokes)
     assert again.fingering == result.fingering and again.fingerings == {result.fingering: None}
-    # three performances (no choice of fingering, no search), and the two the fixture's choice took
-    assert again.env_steps == 5 * 158 and again.fingers["from"]["env_steps"] == 2 * 158
+    # three performances (no choice of fingering, no search), and those the fixture's fingers
+    # took before its rehearsal: none (its fingering was given, not chosen by playing)
+    assert again.env_steps == 3 * 158 + again.fingers["from"]["env_steps"] and again.fingers["from"]["env_steps"] == 0
     first, replay, retimed = again.history
     assert first["note_f1"] == result.history[0]["note_f1"]
     # The strike times are rehearsed from the best performance so far, played again first;
@@ -406,7 +411,9 @@ def test_cli_rehearse_writes_a_checkpoint_that_eval_scores(capsys, tmp_path):
     assert cli_main(["rehearse", "--song", "twinkle", "--iterations", "1", "--intensities", "1", "--finger-passes", "0",
                      "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    kinematic_row = next(r for r in embedded()["songs"]["twinkle"]["rows"] if r["method"] == "kinematic")
+    # it plays the fingering it chose (refingered on plan 11), whose RESULTS.md row is kinematic_refingered
+    row_name = {"labels": "kinematic", "refingered": "kinematic_refingered"}[checkpoints.read_config(out)["fingering"]]
+    kinematic_row = next(r for r in embedded()["songs"]["twinkle"]["rows"] if r["method"] == row_name)
     assert f"c 1.00 performance  0: Note F1 {kinematic_row['note_f1']:.3f}" in printed and f"checkpoint: {out}" in printed
     assert cli_main(["eval", "--song", "twinkle", "--checkpoints", str(out), "--json"]) == 0
     (row,) = json.loads(capsys.readouterr().out)
