@@ -135,8 +135,13 @@ class HandModel:
         the keys from its place."""
         if self.misses is None:
             return MISS_FRACTION if abs(distance) > self.reach else 0.0
-        points = self.misses[finger]
-        return float(np.interp(abs(distance), [d for d, _ in points], [share for _, share in points], left=0.0))
+        points, d = self.misses[finger], abs(distance)
+        if d < points[0][0]:
+            return 0.0
+        for (d0, s0), (d1, s1) in zip(points, points[1:]):  # a few points: plain Python beats np.interp's call
+            if d < d1:
+                return s0 + (s1 - s0) * (d - d0) / (d1 - d0)
+        return points[-1][1]
 
 
 def _chords(notes: Sequence[HandNote], key_y: np.ndarray) -> List[Tuple[int, List[int]]]:
