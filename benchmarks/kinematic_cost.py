@@ -9,7 +9,8 @@ two IK solvers the issue names, on the same problem in the same process.
   3-D FrameTask per fingertip site and a PostureTask, as many iterations as the
   controller runs, from the same states;
 * planning the fingering of a score without labels before it plays (`strokes_planned`,
-  as the current plan does it: from plan 9 a held key may be let go for a chord) against
+  as the current plan does it: from plan 9 a held key may be let go for a chord, from plan 11
+  each finger is weighed by its own reach) against
   the nearest-fingertip assignment it replaced (`strokes_discovered`), per note of the song.
 
 Rounds interleave the variants so machine noise hits them alike. Prints milliseconds
@@ -115,7 +116,7 @@ def time_fingering(pianist) -> dict:
     targets = pianist.task.targets
     start = time.perf_counter()
     kinematic.strokes_planned(targets, pianist.key_points, pianist.key_is_black, pianist.press_offsets,
-                              kinematic.PLAN.finger_reach, kinematic.PLAN.let_go)
+                              kinematic.PLAN.finger_reach, kinematic.PLAN.let_go, kinematic.PLAN.miss_curves)
     middle = time.perf_counter()
     kinematic.strokes_discovered(targets, pianist.key_points, pianist.press_offsets)
     end = time.perf_counter()
