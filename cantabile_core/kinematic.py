@@ -243,12 +243,12 @@ PLANS[10] = dataclasses.replace(PLANS[9], version=10, wrist_reach=0.04)
 # 11: plan 10, and the fingering for this hand weighs each stroke by how often a finger
 # sounds a key that far across the keys from its place (`miss_curves`), not 65% of its
 # frames lost beyond 1.5 cm for every finger. On plan 10 a thumb sounded 1 of 29 strokes
-# more than 1 cm off its place, the other fingers 86% to 2 cm, 70% to 2.5 cm and 22-40%
+# more than 1 cm off its place, the other fingers 81-87% to 2 cm, 70% to 2.5 cm and 22-40%
 # beyond (`python scripts/reach_curve.py`; nocturne refingered's 12 strokes beyond 1.5 cm
 # were all its left hand's two-note chords a sixth or a seventh wide, 2.7-4.3 cm off each
-# side, and 1 of them sounded). The fingers' curve as measured
-# (none lost to 2 cm) played Clair de Lune refingered 0.752, not 0.844: the strokes measured
-# there were the few the planner let through, so theirs starts at 1.5 cm, graded. Means over
+# side, and 1 of them sounded). The fingers' curve as measured (none lost to 2 cm) played
+# Clair de Lune refingered 0.752, not 0.844: the strokes measured there were the few the
+# planner let through, so theirs starts at 1.5 cm, graded. Means over
 # c = 0.8-1.2, uncorrected, Note F1 / Onset F1 / Velocity F1: nocturne refingered 0.701 /
 # 0.520 / 0.248 -> 0.741 / 0.528 / 0.221, with its labels hidden 0.693 / 0.526 / 0.234 ->
 # 0.728 / 0.525 / 0.236, twinkle (both) 0.893 / 0.707 / 0.365 -> 0.914 / 0.768 / 0.371, Clair
