@@ -307,12 +307,13 @@ def test_a_residual_learns_on_a_rehearsal_and_carries_its_corrections(rehearsed,
 
 @pytest.mark.slow
 def test_a_search_for_fingers_keeps_what_sounds_more_and_the_rehearsal_replays_it(tmp_path):
-    """Twinkle rehearsed at c = 1 with one pass of the search for fingers and hand places,
+    """Twinkle rehearsed on its labels at c = 1 with one pass of the search for fingers and hand places,
     then one performance: each change the search kept raised Note F1 + Onset F1, never puts
     a thumb on a black key, and the checkpoint plays the notes with those fingers, the
     hands at those places."""
     song = songs.load("twinkle")
-    result = rehearsal.rehearse(song, rehearsal.Settings(iterations=1, intensities=(1.0,), finger_passes=1))
+    result = rehearsal.rehearse(song, rehearsal.Settings(iterations=1, intensities=(1.0,), finger_passes=1),
+                                fingering="labels")  # (on plan 11 `auto` would choose refingered)
     search = result.fingers
     changed = search["changed"]
     assert search["intensity"] == 1.0 and search["passes"] == 1
