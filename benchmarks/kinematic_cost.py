@@ -115,8 +115,7 @@ def time_fingering(pianist) -> dict:
     nearest fingertip."""
     targets = pianist.task.targets
     start = time.perf_counter()
-    kinematic.strokes_planned(targets, pianist.key_points, pianist.key_is_black, pianist.press_offsets,
-                              kinematic.PLAN.finger_reach, kinematic.PLAN.let_go, kinematic.PLAN.miss_curves)
+    kinematic.strokes_planned(targets, pianist.key_points, pianist.key_is_black, pianist.press_offsets, kinematic.PLAN)
     middle = time.perf_counter()
     kinematic.strokes_discovered(targets, pianist.key_points, pianist.press_offsets)
     end = time.perf_counter()

@@ -443,32 +443,32 @@ def strokes_discovered(targets, key_positions: np.ndarray, rest_tips: np.ndarray
     return sorted(strokes, key=lambda s: (s.onset, s.key))
 
 
-def hand_model(press_offsets: np.ndarray, hand: int, reach: float,
-               miss_curves: Optional[Tuple[fingering_lib.Curve, fingering_lib.Curve]] = None) -> fingering_lib.HandModel:
+def hand_model(press_offsets: np.ndarray, hand: int, plan: Plan) -> fingering_lib.HandModel:
     """What hand 0 (right) or 1 (left) can play, for the fingering planner: its fingers'
-    places across the keys (`press_offsets`' y), `reach` either side (or, given `miss_curves`,
-    the thumb's curve and the other fingers'), no black key to the thumb."""
-    misses = None if miss_curves is None else (miss_curves[0],) + (miss_curves[1],) * 4
-    return fingering_lib.HandModel(tuple(press_offsets[5 * hand : 5 * hand + 5, 1]), reach, no_black=(0,), misses=misses)
+    places across the keys (`press_offsets`' y), the plan's `finger_reach` either side (or,
+    with its `miss_curves`, the thumb's curve and the other fingers'), no black key to the thumb."""
+    curves = plan.miss_curves
+    misses = None if curves is None else (curves[0],) + (curves[1],) * 4
+    return fingering_lib.HandModel(tuple(press_offsets[5 * hand : 5 * hand + 5, 1]), plan.finger_reach,
+                                   no_black=(0,), misses=misses)
 
 
 def strokes_planned(targets, key_positions: np.ndarray, key_black: np.ndarray, press_offsets: np.ndarray,
-                    reach: float, let_go: Optional[int] = None,
-                    miss_curves: Optional[Tuple[fingering_lib.Curve, fingering_lib.Curve]] = None) -> List[Stroke]:
+                    plan: Plan) -> List[Stroke]:
     """Fingering planned for this hand model (`fingering.split_hands`, `fingering.plan_hand`):
     each note goes to a hand, then to the finger that loses the fewest frames of sounding
-    keys, where a fingertip reaches `reach` across the keys from its place on the hand
-    (`press_offsets`) and a thumb never takes a black key. Notes no finger can play are
-    left out; with `let_go` (steps), a held key may be let go that long before a chord
-    that needs its finger, or the fingers beside it (the stroke ends there)."""
+    keys, where a fingertip reaches as far across the keys from its place on the hand
+    (`press_offsets`) as the plan's `hand_model` says, and a thumb never takes a black key.
+    Notes no finger can play are left out; with the plan's `let_go` (steps), a held key may
+    be let go that long before a chord that needs its finger, or the fingers beside it (the
+    stroke ends there)."""
     runs = [fingering_lib.HandNote(key, onset, release) for key, onset, release in note_runs(targets.active)]
     key_y = key_positions[:, 1]
     hands = fingering_lib.split_hands(runs, key_y, (float(np.mean(press_offsets[:5, 1])), float(np.mean(press_offsets[5:, 1]))))
     strokes = []
     for hand in (0, 1):
         mine = [n for n, h in zip(runs, hands) if h == hand]
-        model = hand_model(press_offsets, hand, reach, miss_curves)
-        planned = fingering_lib.plan_hand(mine, key_y, key_black, model, let_go=let_go)
+        planned = fingering_lib.plan_hand(mine, key_y, key_black, hand_model(press_offsets, hand, plan), let_go=plan.let_go)
         for n, finger, release in zip(mine, planned.fingers, planned.releases):
             if finger is not None:
                 strokes.append(Stroke(5 * hand + finger, n.key, n.onset, release, int(targets.onset_velocity[n.onset, n.key])))
@@ -735,8 +735,7 @@ class KinematicPianist:
         elif mode == "refingered":
             self.strokes = self._strokes_refingered(targets)
         elif self.plan.finger_reach is not None:
-            self.strokes = strokes_planned(targets, self.key_points, self.key_is_black, self.press_offsets,
-                                           self.plan.finger_reach, self.plan.let_go, self.plan.miss_curves)
+            self.strokes = strokes_planned(targets, self.key_points, self.key_is_black, self.press_offsets, self.plan)
         else:
             self.strokes = strokes_discovered(targets, self.key_points, self.press_offsets)
         self.fingering_mode = mode
@@ -871,7 +870,7 @@ class KinematicPianist:
         for hand in (1, 0):
             mine = [s for s in labels if (s.finger >= 5) == bool(hand)]
             notes = [fingering_lib.HandNote(s.key, s.onset, s.release) for s in mine]
-            model = hand_model(self.press_offsets, hand, self.plan.finger_reach, self.plan.miss_curves)
+            model = hand_model(self.press_offsets, hand, self.plan)
             keep_clear = None
             if hand == 0:  # the right hand's place (its shift) stays clear of the left forearm's path
                 limit = self._clear_of_left(self._plan_forearm(targets.steps, strokes))

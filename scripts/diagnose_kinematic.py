@@ -109,12 +109,11 @@ def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] 
         if offset is not None and abs(offset) <= 2:
             matched.add((stroke.onset + offset, stroke.key))
         if not thumb_on_black(stroke, pianist.key_is_black):
-            place = pianist.finger_place(stroke.finger, stroke.onset)
-            within = abs(pianist.key_points[stroke.key, 1] - place) <= REACH
-            reach[(within, offset is not None and abs(offset) <= 2)] += 1
+            distance = abs(float(pianist.key_points[stroke.key, 1] - pianist.finger_place(stroke.finger, stroke.onset)))
+            near = offset is not None and abs(offset) <= 2  # sounded within 2 steps
+            reach[(distance <= REACH, near)] += 1
             down = result.key_states[stroke.onset : stroke.release, stroke.key]
-            distances.append((stroke.finger, abs(float(pianist.key_points[stroke.key, 1] - place)),
-                              offset is not None and abs(offset) <= 2, float(down.mean()) if len(down) else 0.0))
+            distances.append((stroke.finger, distance, near, float(down.mean()) if len(down) else 0.0))
         if outcome == "on time":
             notes[(outcome, "")] += 1
             continue

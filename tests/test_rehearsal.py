@@ -359,7 +359,7 @@ def test_a_rehearsal_again_with_an_earlier_ones_fingers_plays_them_and_refuses_a
     assert again.fingering == result.fingering and again.fingerings == {result.fingering: None}
     # three performances (no choice of fingering, no search), and those the fixture's fingers
     # took before its rehearsal: none (its fingering was given, not chosen by playing)
-    assert again.env_steps == 3 * 158 + again.fingers["from"]["env_steps"] and again.fingers["from"]["env_steps"] == 0
+    assert again.env_steps == 3 * 158 and again.fingers["from"]["env_steps"] == 0
     first, replay, retimed = again.history
     assert first["note_f1"] == result.history[0]["note_f1"]
     # The strike times are rehearsed from the best performance so far, played again first;
