@@ -34,8 +34,13 @@ nocturne at c = 1 (the session-25 rehearsal's fingers, `cantabile rehearse --son
 --intensities 1 --fingers-from ...`), the performance kept of 25 scores Note F1 / Onset F1 /
 Velocity F1 0.735 / 0.564 / 0.464, 0.735 / 0.555 / 0.473 with `--max-lead 0`, and 0.740 /
 0.631 / 0.459 with `--retime-softest 127`, its onsets bought with loudness. The corrections of
-the performance that scored best (Note F1 + Onset F1 + Velocity F1, the uncorrected one
-included, so rehearsal never keeps a worse performance than it started from) are kept.
+the performance that scored best (Note F1 + Onset F1 + Velocity F1, less
+`Settings.loudness_weight` times |ln| of how much louder or softer than asked its on-time
+strikes sounded on the whole, `loudness`; the uncorrected one included, so rehearsal never
+keeps a performance worse on that than the one it started from) are kept. Velocity F1
+counts each strike within 8 of g_cmd alike, so the score alone cannot see a bias of a few
+velocity steps over the whole song, which at c = 0.5 (g_cmd 20 on average for nocturne) is
+a tenth of the loudness.
 
 Before it corrects anything, a rehearsal of a score with fingering labels chooses how to
 finger it by playing it: with the labels, and with the labels' hands but fingers planned
@@ -118,6 +123,16 @@ class Settings:
     # m across the keys: the search for fingers also tries each missed note's chord with its
     # hand's place moved by each of these (`search_fingers`; empty: the places stay the plan's).
     place_moves: Sequence[float] = (-0.02, -0.01, 0.01, 0.02)
+    # The performance kept at each intensity is the one whose `score` less this times
+    # |ln(loudness)| is highest, loudness being its on-time strikes' mean velocity over
+    # their mean g_cmd (`loudness`; 0: the score alone). The score cannot see a bias that
+    # each strike's tolerance hides: on nocturne's plan-11 fingers (session 33), with the
+    # score alone the kept performances sounded 1.10 times g_cmd at c = 0.5 and 0.86 at
+    # 1.5, and the loudness followed the command with slope 0.763 over c = 0.5-1.5; with
+    # weight 2, 0.844 (`cantabile intensity-sweep`). The strike times are rehearsed from
+    # the best performance on the score alone: from the best with the weight, the kept
+    # performances sounded fewer onsets on time at the same slope (a session-33 trial).
+    loudness_weight: float = 2.0
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -128,6 +143,8 @@ class Settings:
             raise ValueError(f"finger_passes must be at least 0, got {self.finger_passes}")
         if self.retime_after < 1:
             raise ValueError(f"retime_after must be at least 1, got {self.retime_after}")
+        if self.loudness_weight < 0:
+            raise ValueError(f"loudness_weight must be at least 0, got {self.loudness_weight:g}")
         if self.retime_softest <= 0:
             raise ValueError(f"retime_softest must be above 0, got {self.retime_softest:g}")
         if not 0 <= self.max_lead <= TIMING_WINDOW:
@@ -183,6 +200,14 @@ def stroke_timing(pianist: kinematic.KinematicPianist, env: CantabileEnv) -> Dic
                 and (step == s.onset or (step, s.key) not in written)]
         timing[(s.finger, s.onset, s.key)] = min(near, key=lambda d: (abs(d), d)) if near else None
     return timing
+
+
+def loudness(pianist: kinematic.KinematicPianist, errors: Dict[tuple, Optional[float]], intensity: float) -> Optional[float]:
+    """Mean realised over mean commanded velocity of the strokes that sounded in their
+    written step (`stroke_errors`); None when none did."""
+    asked = {(s.finger, s.onset, s.key): float(command_velocity([s.velocity], intensity)[0]) for s in pianist.strokes}
+    heard = [(asked[k], asked[k] + e) for k, e in errors.items() if e is not None]
+    return sum(v for _, v in heard) / sum(g for g, _ in heard) if heard else None
 
 
 def score(metrics: dict) -> float:
@@ -431,11 +456,12 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
         last_on_time: Dict[tuple, Tuple[float, int]] = {}  # the (aim, lead) it last sounded in its step at
         last_near: Dict[tuple, int] = {}  # the lead it last sounded at within the timing window
         settled = set()  # strokes lost when their lead moved: it moves no more
-        best = None
+        best = None  # the performance kept: (its score less the loudness weight's term, aims, leads, index)
+        start = None  # the one the strike times are rehearsed from: the same on its score alone
         for iteration in range(settings.iterations):
             retiming = iteration >= settings.retime_after and settings.max_lead > 0
             if iteration == settings.retime_after:  # the strike times, from the best velocities so far
-                aim, lead = dict(best[1]), dict(best[2])
+                aim, lead = dict(start[1]), dict(start[2])
             pianist.rehearsal = kinematic.Rehearsal(np.array([c]), strokes, np.array([[aim[k] for k in keys]]),
                                                     leads=np.array([[lead[k] for k in keys]]), places=places)
             pianist.forget_strikes()
@@ -449,19 +475,23 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
             # reached the key's threshold: its timing was bought with its loudness. Such a
             # performance is not kept, and the strike goes back to its last lead, for good.
             muffled = {k for k in keys if lead[k] and errors[k] is not None and errors[k] < -settings.retime_softest}
+            ratio = loudness(pianist, errors, c)
             row = {"intensity": c, "performance": iteration, "note_f1": scores["note_f1"],
                    "onset_f1": scores["onset_f1"], "velocity_f1": scores["velocity_f1"],
                    "on_time": len(heard), "within_8": int(np.sum(np.abs(heard) <= 8)) if heard else 0,
                    "off_time": sum(d is not None and d != 0 for d in timing.values()),
                    "retimed": sum(v != 0 for v in lead.values()),  # strikes this performance started off their step
                    "muffled": len(muffled),  # of them, sounded in their step far softer than asked
-                   "env_steps": result.env_steps}
+                   "loudness": ratio, "env_steps": result.env_steps}
             result.history.append(row)
             if on_performance is not None:
                 on_performance(row)
-            total = score(scores)
+            plain = score(scores)
+            total = plain - settings.loudness_weight * (abs(np.log(ratio)) if ratio else 0.0)
             if not muffled and (best is None or total > best[0]):
                 best = (total, dict(aim), dict(lead), iteration)
+            if not muffled and (start is None or plain > start[0]):
+                start = (plain, dict(aim), dict(lead), iteration)
             for k in keys:
                 error, off = errors[k], timing[k]
                 if k in muffled:

@@ -19,7 +19,8 @@ while it is held (split into keys that crept back over the threshold, sensed at 
 5 or less, and keys struck again), a key struck by a finger that is striking or holding
 its own (a neighbour hit), or by a finger at rest. Then how loud the strokes sounded in their step
 are against their written velocity, white keys and black keys apart (the strike calibration
-probes white keys). Last, the steps in which the two forearms are
+probes white keys), and the thumbs' strokes and the other fingers' apart (a thumb strikes
+at most velocity 28 on the calibration's probe, `scripts/thumb_strike.py`). Last, the steps in which the two forearms are
 in contact (MuJoCo contact distance below zero), which stops a hand short of its place,
 and how often a stroke sounds with its key within 1.5 cm across the keys of its finger's
 planned place on the hand and beyond it (the reach the planned fingering assumes).
@@ -87,10 +88,13 @@ def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] 
         by_key[key].append(step)
 
     loudness = {False: [], True: []}  # black? -> (realised, written) of the strokes sounded in their step
+    thumbs = {False: [], True: []}  # a thumb's? -> the same
     in_step = {(step, key): velocity for step, key, velocity in sounded}
     for stroke in pianist.strokes:
         if (stroke.onset, stroke.key) in in_step:
-            loudness[bool(pianist.key_is_black[stroke.key])].append((in_step[stroke.onset, stroke.key], stroke.velocity))
+            pair = (in_step[stroke.onset, stroke.key], stroke.velocity)
+            loudness[bool(pianist.key_is_black[stroke.key])].append(pair)
+            thumbs[stroke.finger % 5 == 0].append(pair)
     notes = collections.Counter()
     matched = set()
     reach = collections.Counter()  # (within REACH of the finger's place?, sounded within 2 steps?)
@@ -141,7 +145,7 @@ def diagnose(name: str, fingering: str = "auto", plan: Optional[kinematic.Plan] 
         busy = any(s.finger == finger and s.onset - 3 <= step <= s.release for s in pianist.strokes)
         extra["neighbour of a striking or holding finger" if busy else "a resting finger"] += 1
     return {"song": name, "fingering": pianist.fingering_mode, "metrics": metrics, "notes": notes,
-            "extra": extra, "loudness": loudness, "intensity": intensity,
+            "extra": extra, "loudness": loudness, "loudness_thumbs": thumbs, "intensity": intensity,
             "frames": lost_frames(pianist.strokes, env.task.targets.active, result.key_states, pianist.key_is_black),
             "contact_steps": int(np.sum(contact)), "steps": len(contact),
             "strokes": len(pianist.strokes), "reach": reach, "distances": distances, "written": len(kinematic.note_runs(env.task.targets.active))}
@@ -194,10 +198,11 @@ def report(d: Dict[str, object]) -> str:
         if cause == FRAME_CAUSES[1]:
             lines.append(f"  {THUMB_ON_BLACK:62s} {frames[THUMB_ON_BLACK]}")
     parts = []
-    for black, name in ((False, "white"), (True, "black")):
-        pairs = np.array(d["loudness"][black]).reshape(-1, 2)
-        parts.append(f"{name} keys {pairs[:, 0].mean() / pairs[:, 1].mean():.3f} ({len(pairs)} strokes)" if len(pairs)
-                     else f"{name} keys none")
+    for split, key, name in ((d["loudness"], False, "white keys"), (d["loudness"], True, "black keys"),
+                             (d["loudness_thumbs"], True, "thumbs"), (d["loudness_thumbs"], False, "other fingers")):
+        pairs = np.array(split[key]).reshape(-1, 2)
+        parts.append(f"{name} {pairs[:, 0].mean() / pairs[:, 1].mean():.3f} ({len(pairs)} strokes)" if len(pairs)
+                     else f"{name} none")
     lines.append(f"mean realised over written velocity of the strokes sounded in their step, at c = {d['intensity']:g}: "
                  + ", ".join(parts))
     lines.append(f"forearms in contact in {d['contact_steps']} of {d['steps']} steps")

@@ -267,6 +267,10 @@ def test_the_failure_breakdown_accounts_for_every_note():
     # loudness per key colour over the strokes sounded in their step (twinkle has no black keys)
     assert len(d["loudness"][False]) == d["metrics"]["matched_onsets"] and not d["loudness"][True]
     assert "black keys none" in diagnose_kinematic.report(d)
+    # and the thumbs' strokes apart from the other fingers'
+    assert sorted(d["loudness_thumbs"][True] + d["loudness_thumbs"][False]) == sorted(d["loudness"][False])
+    assert f"thumbs {np.mean([v for v, _ in d['loudness_thumbs'][True]]) / np.mean([g for _, g in d['loudness_thumbs'][True]]):.3f}" \
+        in diagnose_kinematic.report(d)
     frames = d["frames"]  # every written frame is down or lost to one cause
     assert frames["down"] + sum(frames[c] for c in diagnose_kinematic.FRAME_CAUSES[:5]) == frames["written"] == 295
 

@@ -171,9 +171,10 @@ def test_settings_refuse_what_cannot_be_rehearsed():
 @pytest.fixture(scope="module")
 def rehearsed(tmp_path_factory):
     """Twinkle rehearsed at c = 1 for two performances (the second is the corrected one), on
-    its labels (no choice of fingering, no search for fingers, no strike moved in time)."""
+    its labels (no choice of fingering, no search for fingers, no strike moved in time), the
+    performance kept on its score alone (no loudness weight)."""
     song = songs.load("twinkle")
-    settings = rehearsal.Settings(iterations=2, intensities=(1.0,), finger_passes=0)
+    settings = rehearsal.Settings(iterations=2, intensities=(1.0,), finger_passes=0, loudness_weight=0.0)
     result = rehearsal.rehearse(song, settings, fingering="labels")
     directory = rehearsal.save(tmp_path_factory.mktemp("rehearsal") / "twinkle", song, result)
     return song, result, directory
@@ -230,6 +231,37 @@ def test_a_rehearsal_checkpoint_replays_the_performance_it_kept(rehearsed):
         kept["note_f1"], kept["onset_f1"], kept["velocity_f1"])
     logged = checkpoints.read_metrics(directory)
     assert [r["performance"] for r in logged] == [0, 1]
+
+
+def test_a_rehearsal_keeps_the_performance_whose_loudness_follows_the_command():
+    """With a loudness weight, the performance kept is the best on Note F1 + Onset F1 +
+    Velocity F1 less the weight times |ln(loudness)|, loudness being the on-time strikes'
+    mean velocity over their mean g_cmd: not the best on the score alone where that one
+    plays softer than asked. The strike times are rehearsed from the best on the score
+    alone, played again first."""
+    song = songs.load("twinkle")
+    settings = rehearsal.Settings(iterations=5, intensities=(1.0,), finger_passes=0, retime_after=4,
+                                  loudness_weight=1.0)
+    result = rehearsal.rehearse(song, settings, fingering="labels")
+    history = result.history
+    # the first performance's loudness, from its onsets: uncorrected, the same performance
+    env = CantabileEnv(song, TaskConfig(intensity=1.0, fingering="labels"), seed=0)
+    env.reset(seed=0)
+    pianist = kinematic.KinematicPianist(env, fingering="labels")
+    rollout.rollout(env, pianist, seed=0)
+    sounded = {(step, key): v for step, key, v, _ in env.task.performance.onsets}
+    on_time = [(s.velocity, sounded[(s.onset, s.key)]) for s in pianist.strokes if (s.onset, s.key) in sounded]
+    assert on_time and history[0]["loudness"] == pytest.approx(sum(v for _, v in on_time) / sum(g for g, _ in on_time))
+    scores = [h["note_f1"] + h["onset_f1"] + h["velocity_f1"] for h in history]
+    weighed = [s - abs(np.log(h["loudness"])) for s, h in zip(scores, history)]
+    # measured (plan 11): of the four velocity rehearsals the fourth scores best, 2.193, at
+    # loudness 0.815, and the third, 2.134 at 1.001, is kept
+    assert result.chosen[1.0] == int(np.argmax(weighed)) != int(np.argmax(scores[:4]))
+    best_played = int(np.argmax(scores[:4]))
+    assert {k: history[4][k] for k in ("note_f1", "onset_f1", "velocity_f1", "loudness")} == \
+        {k: history[best_played][k] for k in ("note_f1", "onset_f1", "velocity_f1", "loudness")}
+    with pytest.raises(ValueError, match="loudness_weight must be at least 0"):
+        rehearsal.Settings(loudness_weight=-1)
 
 
 def test_a_rehearsal_plays_with_the_fingering_that_scored_better_uncorrected(tmp_path):
@@ -435,6 +467,7 @@ def test_cli_help_names_the_default_settings():
     assert f"default {rehearsal.Settings().max_lead}," in helps["max_lead"]
     assert f"default {rehearsal.Settings().retime_after}," in helps["retime_after"]
     assert f"default {rehearsal.Settings().retime_softest:g}," in helps["retime_softest"]
+    assert f"default {rehearsal.Settings().loudness_weight:g}," in helps["loudness_weight"]
 
 
 def test_cli_offers_the_pianists_fingerings():

@@ -70,6 +70,10 @@ def add_commands(sub) -> None:
     p.add_argument("--retime-softest", type=float, default=None,
                    help="a strike moved in time that sounds this far below g_cmd (MIDI velocity) goes back, and its "
                         "performance is not kept (default 16, rehearsal.Settings; 127: never)")
+    p.add_argument("--loudness-weight", type=float, default=None,
+                   help="keep at each intensity the performance whose Note F1 + Onset F1 + Velocity F1 less this "
+                        "times |ln(mean realised / mean commanded velocity)| is highest (default 2, rehearsal.Settings; "
+                        "0: the score alone)")
     p.add_argument("--place-moves", type=float, nargs="*", default=None, metavar="M",
                    help="metres the search also moves a missed note's chord's hand place by, one trial each "
                         "(default -0.02 -0.01 0.01 0.02, rehearsal.Settings; none given: the places stay the plan's)")
@@ -127,7 +131,7 @@ def cmd_rehearse(args) -> int:
     try:
         given = {"iterations": args.iterations, "tolerance": args.tolerance, "finger_passes": args.finger_passes,
                  "max_lead": args.max_lead, "retime_after": args.retime_after,
-                 "retime_softest": args.retime_softest,
+                 "retime_softest": args.retime_softest, "loudness_weight": args.loudness_weight,
                  "place_moves": tuple(args.place_moves) if args.place_moves is not None else None,
                  "intensities": tuple(args.intensities) if args.intensities else None}
         settings = rehearsal.Settings(**{k: v for k, v in given.items() if v is not None})
