@@ -129,7 +129,8 @@ class Settings:
     # each strike's tolerance hides: on nocturne's plan-11 fingers (session 33), with the
     # score alone the kept performances sounded 1.10 times g_cmd at c = 0.5 and 0.86 at
     # 1.5, and the loudness followed the command with slope 0.763 over c = 0.5-1.5; with
-    # weight 2, 0.844 (`cantabile intensity-sweep`). The strike times are rehearsed from
+    # weight 1, 0.797; 2, 0.844; 3, 0.877, its Velocity F1 at the ends falling (0.400, 0.396, 0.373)
+    # (`cantabile intensity-sweep`, `scripts/compare_plans.py`). The strike times are rehearsed from
     # the best performance on the score alone: from the best with the weight, the kept
     # performances sounded fewer onsets on time at the same slope (a session-33 trial).
     loudness_weight: float = 2.0
