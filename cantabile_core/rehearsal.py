@@ -212,7 +212,8 @@ def loudness(pianist: kinematic.KinematicPianist, errors: Dict[tuple, Optional[f
 
 
 def score(metrics: dict) -> float:
-    """What a rehearsal keeps the best of: Note F1 + Onset F1 + Velocity F1."""
+    """How well a performance played: Note F1 + Onset F1 + Velocity F1 (a rehearsal keeps the
+    best on it less the loudness term, `Settings.loudness_weight`)."""
     return metrics["note_f1"] + metrics["onset_f1"] + (metrics["velocity_f1"] or 0.0)
 
 
