@@ -175,16 +175,17 @@ class Result:
     env_spec: Optional[dict] = None  # the env it played in (`checkpoints.env_spec`)
 
 
+def commanded(pianist: kinematic.KinematicPianist, intensity: float) -> Dict[tuple, int]:
+    """Per stroke (finger, onset, key): its g_cmd at `intensity`."""
+    g = command_velocity([s.velocity for s in pianist.strokes], intensity)
+    return {(s.finger, s.onset, s.key): int(v) for s, v in zip(pianist.strokes, g)}
+
+
 def stroke_errors(pianist: kinematic.KinematicPianist, env: CantabileEnv, intensity: float) -> Dict[tuple, Optional[float]]:
     """Per stroke (finger, onset, key): realised - commanded velocity if it sounded in its
     written step, else None."""
     sounded = {(step, key): velocity for step, key, velocity, _ in env.task.performance.onsets}
-    errors = {}
-    for s in pianist.strokes:
-        v = sounded.get((s.onset, s.key))
-        g = int(command_velocity([s.velocity], intensity)[0])
-        errors[(s.finger, s.onset, s.key)] = None if v is None else float(v - g)
-    return errors
+    return {k: float(sounded[k[1:]] - g) if k[1:] in sounded else None for k, g in commanded(pianist, intensity).items()}
 
 
 def stroke_timing(pianist: kinematic.KinematicPianist, env: CantabileEnv) -> Dict[tuple, Optional[int]]:
@@ -206,7 +207,7 @@ def stroke_timing(pianist: kinematic.KinematicPianist, env: CantabileEnv) -> Dic
 def loudness(pianist: kinematic.KinematicPianist, errors: Dict[tuple, Optional[float]], intensity: float) -> Optional[float]:
     """Mean realised over mean commanded velocity of the strokes that sounded in their
     written step (`stroke_errors`); None when none did."""
-    asked = {(s.finger, s.onset, s.key): float(command_velocity([s.velocity], intensity)[0]) for s in pianist.strokes}
+    asked = commanded(pianist, intensity)
     heard = [(asked[k], asked[k] + e) for k, e in errors.items() if e is not None]
     return sum(v for _, v in heard) / sum(g for g, _ in heard) if heard else None
 

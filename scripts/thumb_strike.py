@@ -17,15 +17,12 @@ range; a command at the end of its range cannot be driven further.
 import argparse
 import dataclasses
 import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import calibrate_strike  # noqa: E402  (the probe song and its pianist)
-
-from cantabile_core import kinematic  # noqa: E402
-from cantabile_core.env import CantabileEnv, TaskConfig  # noqa: E402
+import calibrate_strike  # the probe song and its pianist (this directory)
+from cantabile_core import kinematic
+from cantabile_core.env import CantabileEnv, TaskConfig
 
 PREFIXES = ("TH", "FF", "MF", "RF", "LF")
 
