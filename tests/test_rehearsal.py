@@ -422,7 +422,23 @@ def test_a_rehearsal_again_with_an_earlier_ones_fingers_plays_them_and_refuses_a
     assert "give none of" in capsys.readouterr().err
     assert cli_main(["rehearse", "--song", "twinkle", "--fingers-from", str(tmp_path), "--out", str(out)]) == 2
     assert "cannot take fingers from" in capsys.readouterr().err
+    assert cli_main(["rehearse", "--song", "twinkle", "--plan", "7", "--fingers-from", str(directory), "--out", str(out)]) == 2
+    assert "not plan 7" in capsys.readouterr().err  # its fingers sounded on its own plan
     assert not out.exists()
+
+
+def test_cli_rehearses_on_the_plan_it_is_given(capsys, tmp_path):
+    out = tmp_path / "plan8"
+    assert cli_main(["rehearse", "--song", "twinkle", "--plan", "8", "--fingering", "labels", "--finger-passes", "0",
+                     "--iterations", "1", "--intensities", "1", "--quiet", "--out", str(out)]) == 0
+    base = checkpoints.read_config(out)["rehearsal"]["base"]
+    assert base["plan"] == 8 and base["kinematic"] == kinematic.fingerprint(kinematic.PLANS[8])
+    env, policy = rollout.build_policy(out, songs.load("twinkle"), 1.0)
+    assert policy.plan == kinematic.PLANS[8]
+    assert cli_main(["rehearse", "--song", "twinkle", "--plan", "99", "--out", str(tmp_path / "x")]) == 2
+    assert f"--plan 99: no such plan; the kept plans are {', '.join(map(str, sorted(kinematic.PLANS)))}" in \
+        capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
 
 
 def test_cli_rehearse_names_bad_intensities(capsys, tmp_path):

@@ -77,6 +77,9 @@ def add_commands(sub) -> None:
     p.add_argument("--place-moves", type=float, nargs="*", default=None, metavar="M",
                    help="metres the search also moves a missed note's chord's hand place by, one trial each "
                         "(default -0.02 -0.01 0.01 0.02, rehearsal.Settings; none given: the places stay the plan's)")
+    p.add_argument("--plan", type=positive_int, default=None,
+                   help="the kept plan of the kinematic pianist to rehearse on (default: the current one); "
+                        "--fingers-from takes a rehearsal on the same plan")
     p.add_argument("--quiet", action="store_true", help="do not print a line per performance")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=cmd_rehearse)
@@ -125,9 +128,12 @@ def cmd_train(args) -> int:
 
 
 def cmd_rehearse(args) -> int:
-    from cantabile_core import checkpoints, rehearsal  # MuJoCo: 4 s
+    from cantabile_core import checkpoints, kinematic, rehearsal  # MuJoCo: 4 s
 
     song = load_song(args.song)
+    if args.plan is not None and args.plan not in kinematic.PLANS:
+        raise UsageError(f"--plan {args.plan}: no such plan; the kept plans are {', '.join(map(str, sorted(kinematic.PLANS)))}")
+    plan = kinematic.PLANS[args.plan] if args.plan is not None else None
     try:
         given = {"iterations": args.iterations, "tolerance": args.tolerance, "finger_passes": args.finger_passes,
                  "max_lead": args.max_lead, "retime_after": args.retime_after,
@@ -164,11 +170,11 @@ def cmd_rehearse(args) -> int:
                          "none of --fingering, --finger-passes and --place-moves with it")
     if args.fingers_from is not None:
         try:
-            rehearsal.fingers_of(args.fingers_from, song)  # refused before any performance
+            rehearsal.fingers_of(args.fingers_from, song, plan)  # refused before any performance
         except ValueError as error:
             raise UsageError(str(error)) from None
-    result = rehearsal.rehearse(song, settings, fingering=args.fingering, on_performance=show, on_fingers=moved,
-                                fingers_from=args.fingers_from)
+    result = rehearsal.rehearse(song, settings, fingering=args.fingering, plan=plan, on_performance=show,
+                                on_fingers=moved, fingers_from=args.fingers_from)
     out = rehearsal.save(args.out, song, result)
     kept = ", ".join(f"c {c:g}: performance {i}" for c, i in result.chosen.items())
     print(f"kept {kept}\ncheckpoint: {out}")
