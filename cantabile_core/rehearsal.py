@@ -118,7 +118,9 @@ class Settings:
     # MIDI velocity: a strike moved in time that sounds in its step more than this below
     # g_cmd goes back (on nocturne at c = 1.5, the strikes a lead brought into their step
     # sounded 60 below g_cmd on average, and the kept performance's loudness followed the
-    # command with slope 0.74 rather than 0.98).
+    # command with slope 0.74 rather than 0.98). Clair de Lune's shipped rehearsal sends none
+    # back (127) and leaves too soft a whole to the loudness weight: Onset F1 0.697 -> 0.744 at
+    # c = 1 with 40 performances (session 34); on nocturne that kept a worse one (README).
     retime_softest: float = 16.0
     # m across the keys: the search for fingers also tries each missed note's chord with its
     # hand's place moved by each of these (`search_fingers`; empty: the places stay the plan's).
