@@ -177,6 +177,11 @@ class Plan:
     # stroke's frames lost), `fingering.HandModel.misses`. None: `finger_reach` for every
     # finger, and MISS_FRACTION of the frames beyond it.
     miss_curves: Optional[Tuple[fingering_lib.Curve, fingering_lib.Curve]] = None
+    # Added in plan 12. m across the keys: a fingertip settling to strike a white key
+    # (`settle_steps`) while further than this from its key's centre line stays at the black
+    # keys' tops or above: lower, it sounds the black key beside its own as it comes across.
+    # None: it settles at once.
+    settle_align: Optional[float] = None
 
     def fingerprint_text(self) -> str:
         """The settings as the residual fingerprint hashes them: each under its name in
@@ -257,6 +262,23 @@ PLANS[10] = dataclasses.replace(PLANS[9], version=10, wrist_reach=0.04)
 PLANS[11] = dataclasses.replace(PLANS[10], version=11, miss_curves=(
     ((0.01, 0.0), (0.0125, 0.8), (0.02, 1.0)),  # the thumb
     ((0.015, 0.0), (0.0175, 0.5), (0.02, 0.65), (0.03, 0.7), (0.05, 0.8))))  # the other fingers
+# 12: plan 11, and a fingertip settling to strike a white key stays at the black keys' tops
+# until it is within 7 mm of its key's centre line (`settle_align`). Of nocturne's 21
+# sounded onsets that match no note (rehearsed, c = 1), 14 were black keys beside a
+# striking or holding finger: a left little finger over white keys 32 and 34, settling
+# from 5-6 mm off toward the black key, sounded 33 and 35 2-3 steps before its own note.
+# Means over c = 0.8-1.2, uncorrected, Note F1 / Onset F1 / Velocity F1: refingered
+# nocturne 0.741 / 0.528 / 0.221 -> 0.740 / 0.541 / 0.238, Clair de Lune 0.837 / 0.480 /
+# 0.200 -> 0.849 / 0.520 / 0.211, twinkle 0.914 / 0.768 / 0.371 -> 0.922 / 0.788 / 0.348;
+# labelled nocturne 0.646 / 0.473 / 0.207 -> 0.642 / 0.467 / 0.193, Clair de Lune 0.697 /
+# 0.631 / 0.265 -> 0.701 / 0.644 / 0.283, twinkle 0.902 / 0.778 / 0.421 -> 0.917 / 0.799 /
+# 0.468; with the labels hidden nocturne 0.728 / 0.525 / 0.236 -> 0.705 / 0.498 / 0.237
+# (lower), Clair de Lune 0.649 / 0.248 / 0.099 -> 0.668 / 0.251 / 0.095, twinkle as
+# refingered. 4 mm: refingered 0.743 / 0.548 / 0.256, 0.841 / 0.524 / 0.185, 0.921 / 0.772 /
+# 0.387; 1 cm with the labels hidden 0.700 / 0.502 / 0.229, 0.663 / 0.261 / 0.100, 0.922 /
+# 0.788 / 0.377 (README). It plays on plan 7's strike calibration (the probe's fingertips
+# settle on their keys' centre lines).
+PLANS[12] = dataclasses.replace(PLANS[11], version=12, settle_align=0.007)
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
 
@@ -1084,7 +1106,12 @@ class KinematicPianist:
             return point, "press", drive if t <= struck else np.nan
         if upcoming is not None and start - t <= self.plan.near_steps and not self._out_of_reach(upcoming, t):
             point = self.press_point(finger, upcoming.key)
-            point[2] += height if start - t <= self.plan.settle_steps else max(height, self.plan.hover_height)
+            settling = start - t <= self.plan.settle_steps
+            point[2] += height if settling else max(height, self.plan.hover_height)
+            align = self.plan.settle_align
+            if (settling and align is not None and tip is not None and not self.key_is_black[upcoming.key]
+                    and abs(tip[1] - point[1]) > align):
+                point[2] = max(point[2], self.keys_top)  # off its key: not below the black keys' tops yet (`settle_align`)
             return point, "hover", np.nan
         point = self.rest_tips[finger].copy()
         point[1] += self.hand_shift(finger, t)

@@ -513,6 +513,30 @@ def test_a_finger_lifts_before_it_crosses_to_its_next_key():
     assert onsets[kinematic.PLAN.version] and abs(onsets[kinematic.PLAN.version][0][0] - 30) <= 2
 
 
+def test_a_fingertip_off_its_white_key_settles_no_lower_than_the_black_keys_tops():
+    """Plan 12's `settle_align`: in the 3 steps before its strike, a fingertip bound for C5
+    (white, C#5 beside it) comes down to its strike's height only once it is within 7 mm
+    of the key's centre line; 1 cm off, toward C#5, it waits at the black keys' tops (plan
+    11 came down at once)."""
+    song = tiny_song([(36, 0.0, 0.2, 50, 9), (72, 1.5, 1.9, 30, 1)])  # soft: struck from resting on the key
+    env = CantabileEnv(song, TaskConfig())
+    env.reset()
+    pianist, before = kinematic.KinematicPianist(env, plan=kinematic.PLANS[12]), kinematic.KinematicPianist(env, plan=kinematic.PLANS[11])
+    assert not pianist.key_is_black[51] and pianist.key_is_black[52]
+    strike_height = pianist.key_tops[51]  # resting on the key: below the black keys' tops
+    assert strike_height < pianist.keys_top - 0.01
+    for t in (27, 28, 29):  # settling; the strike starts at 30
+        for off, settled in ((0.003, True), (0.01, False)):
+            tips = np.tile(pianist.press_point(1, 51), (10, 1))
+            tips[1, 1] += off
+            targets, roles, _ = pianist.fingertip_targets(t, 1.0, tips)
+            assert roles[1] == "hover"
+            assert targets[1, 2] == pytest.approx(strike_height if settled else pianist.keys_top), (t, off)
+            assert before.fingertip_targets(t, 1.0, tips)[0][1, 2] == pytest.approx(strike_height)
+    targets, roles, _ = pianist.fingertip_targets(30, 1.0, tips)  # 1 cm off still strikes (`strike_align`)
+    assert roles[1] == "press" and targets[1, 2] < strike_height
+
+
 def test_a_held_back_strike_of_a_long_note_is_struck_late_once_over_its_key():
     """Plan 5's `late_strike`: off its key when the note is due, the finger waits; once over
     it, with enough of the note left, it strikes; with too little left it stays silent."""
