@@ -276,8 +276,9 @@ PLANS[11] = dataclasses.replace(PLANS[10], version=11, miss_curves=(
 # (lower), Clair de Lune 0.649 / 0.248 / 0.099 -> 0.668 / 0.251 / 0.095, twinkle as
 # refingered. 4 mm: refingered 0.743 / 0.548 / 0.256, 0.841 / 0.524 / 0.185, 0.921 / 0.772 /
 # 0.387; 1 cm with the labels hidden 0.700 / 0.502 / 0.229, 0.663 / 0.261 / 0.100, 0.922 /
-# 0.788 / 0.377 (README). It plays on plan 7's strike calibration (the probe's fingertips
-# settle on their keys' centre lines).
+# 0.788 / 0.377 (README). It plays on plan 7's strike calibration: the probe's fingertips
+# settle on their keys' centre lines, and measured again on plan 12 the file came out
+# byte-identical (`python scripts/calibrate_strike.py --plan 12 --out FILE`).
 PLANS[12] = dataclasses.replace(PLANS[11], version=12, settle_align=0.007)
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 

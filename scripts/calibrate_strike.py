@@ -8,7 +8,7 @@ note, a white key under that finger's place on the hand. The sensed MIDI velocit
 recorded. A plan with soft strikes (`Plan.soft_depths`, plan 5) is also measured resting
 on the key (height 0, drive 1) at each of its shallower depths. The result is written to
 the plan's calibration file (`kinematic.calibration_path`: cantabile_core/data/
-strike_calibration.json for plans 2-4, strike_calibration_<N>.json for plan N from 5 to 7, plan 7's for plans 8 and 9), which
+strike_calibration.json for plans 2-4, strike_calibration_<N>.json for plan N from 5 to 7, plan 7's for plans 8 to 12), which
 `kinematic.StrikeCalibration` inverts to choose a strike for a commanded velocity.
 
     python scripts/calibrate_strike.py [--plan 6] [--heights 0 0.005 ...] [--drives 0.5 1 ...] [--out PATH]

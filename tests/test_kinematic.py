@@ -431,7 +431,7 @@ def test_a_shipped_residual_replays_on_the_plan_it_learnt_on_and_an_unknown_plan
         policy = checkpoints.load_policy(ckpt, env)
         assert policy.base.plan is checkpoints.kinematic_plan(base)
         plans[song] = policy.base.plan.version
-    assert plans == {"nocturne": 7, "clair_de_lune": 6}
+    assert plans == {"nocturne": 7, "clair_de_lune": 11}
     unknown = dict(base, kinematic=dict(base["kinematic"], controller="0" * 16))
     with pytest.raises(checkpoints.CheckpointError, match="controller"):
         checkpoints.kinematic_base(env, unknown)
