@@ -242,12 +242,13 @@ def test_a_rehearsal_keeps_the_performance_whose_loudness_follows_the_command():
     song = songs.load("twinkle")
     settings = rehearsal.Settings(iterations=5, intensities=(1.0,), finger_passes=0, retime_after=4,
                                   loudness_weight=1.0)
-    result = rehearsal.rehearse(song, settings, fingering="labels")
+    plan = kinematic.PLANS[11]  # where the best on the score alone plays softer than asked (plan 12's is the one kept)
+    result = rehearsal.rehearse(song, settings, fingering="labels", plan=plan)
     history = result.history
     # the first performance's loudness, from its onsets: uncorrected, the same performance
     env = CantabileEnv(song, TaskConfig(intensity=1.0, fingering="labels"), seed=0)
     env.reset(seed=0)
-    pianist = kinematic.KinematicPianist(env, fingering="labels")
+    pianist = kinematic.KinematicPianist(env, fingering="labels", plan=plan)
     rollout.rollout(env, pianist, seed=0)
     sounded = {(step, key): v for step, key, v, _ in env.task.performance.onsets}
     on_time = [(s.velocity, sounded[(s.onset, s.key)]) for s in pianist.strokes if (s.onset, s.key) in sounded]
@@ -266,12 +267,14 @@ def test_a_rehearsal_keeps_the_performance_whose_loudness_follows_the_command():
 
 def test_a_rehearsal_plays_with_the_fingering_that_scored_better_uncorrected(tmp_path):
     song = songs.load("twinkle")
-    result = rehearsal.rehearse(song, rehearsal.Settings(iterations=1, intensities=(1.0,), finger_passes=0))
+    # On plan 11 twinkle refingered scores 2.096 uncorrected at c = 1, its labels 2.078 (on
+    # plan 10, whose fingering for this hand weighed every finger alike, 2.00 against 2.08;
+    # on plan 12 2.098 against 2.106): the plan on which the choice is not the labels.
+    result = rehearsal.rehearse(song, rehearsal.Settings(iterations=1, intensities=(1.0,), finger_passes=0),
+                                plan=kinematic.PLANS[11])
     directory = rehearsal.save(tmp_path / "twinkle", song, result)
     tried = result.fingerings
     assert set(tried) == {"labels", "refingered"} and result.fingering == max(tried, key=tried.get)
-    # on plan 11 twinkle refingered scores 2.096 uncorrected at c = 1, its labels 2.078 (on
-    # plan 10, whose fingering for this hand weighed every finger alike, 2.00 against 2.08)
     assert result.fingering == "refingered" and result.env_steps == 3 * 158
     first = result.history[0]  # the same uncorrected performance the choice scored
     assert tried["refingered"] == pytest.approx(first["note_f1"] + first["onset_f1"] + first["velocity_f1"])
@@ -344,8 +347,10 @@ def test_a_search_for_fingers_keeps_what_sounds_more_and_the_rehearsal_replays_i
     a thumb on a black key, and the checkpoint plays the notes with those fingers, the
     hands at those places."""
     song = songs.load("twinkle")
+    # On plan 11 (`auto` would choose refingered there): it keeps fingers and places both
+    # (on plan 12, places alone).
     result = rehearsal.rehearse(song, rehearsal.Settings(iterations=1, intensities=(1.0,), finger_passes=1),
-                                fingering="labels")  # (on plan 11 `auto` would choose refingered)
+                                fingering="labels", plan=kinematic.PLANS[11])
     search = result.fingers
     changed = search["changed"]
     assert search["intensity"] == 1.0 and search["passes"] == 1
@@ -376,7 +381,7 @@ def test_a_search_for_fingers_keeps_what_sounds_more_and_the_rehearsal_replays_i
     env, policy = rollout.build_policy(directory, song, 1.0)
     assert {(s.onset, s.key): s.finger for s in policy.strokes} == fingers
     assert np.array_equal(policy.rehearsal.places, result.rehearsal.places)
-    _, strokes, places, _ = rehearsal.fingers_of(directory, song)  # a rehearsal again on them takes the places too
+    _, strokes, places, _ = rehearsal.fingers_of(directory, song, kinematic.PLANS[11])  # a rehearsal again on them takes the places too
     assert np.array_equal(strokes, result.rehearsal.strokes) and np.array_equal(places, result.rehearsal.places)
     assert not any(c["to"] % 5 == 0 and policy.key_is_black[c["key"]] for c in refingered)  # no thumb on a black key
     scores = rollout.rollout(env, policy).metrics(with_audio=False)
