@@ -61,6 +61,10 @@ black key, a stretch past its reach), and whether another finger sounds the note
 on the passage around it, so only playing it tells. The velocities are then rehearsed
 on the fingers it kept (or on those an earlier rehearsal of the song on the same plan
 found: `fingers_from`, `cantabile rehearse --fingers-from DIR`, no choice and no search).
+With a pass of the search as well (`--finger-passes 1`), the search starts from those
+fingers and places, which may then be a rehearsal on another plan: a plan's change moves
+a few notes, and searching from fingers that play the song already costs a fraction of
+searching from the fingering.
 
 Rehearsing at a few intensities and interpolating between them (`kinematic.Rehearsal`)
 lets the intensity command move freely at run time. No network and no reward are
@@ -382,14 +386,15 @@ def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan,
     return table, _places(moved), record, steps
 
 
-def fingers_of(directory: Path, song, plan: Optional[kinematic.Plan] = None
+def fingers_of(directory: Path, song, plan: Optional[kinematic.Plan] = None, any_plan: bool = False
                ) -> Tuple[str, np.ndarray, Optional[np.ndarray], Optional[dict]]:
     """The fingering, strokes (n, 3: finger, onset, key), hand places moved
     (`kinematic.Rehearsal.places`, None: none) and search record of the rehearsal
     checkpoint in `directory`, for rehearsing `song` again on `plan` (the current one when
     None) with the fingers it found (the record says where from, and the env steps finding
     them took): a ValueError unless it is a rehearsal of this song on this plan (a search's
-    fingers are what sounded on its plan)."""
+    fingers are what sounded on its plan), or, with `any_plan`, on any plan: fingers that
+    are searched again on this one (`rehearse`)."""
     plan = plan or kinematic.PLAN
     try:
         ckpt = checkpoints.load_checkpoint(Path(directory))
@@ -401,7 +406,7 @@ def fingers_of(directory: Path, song, plan: Optional[kinematic.Plan] = None
     if config["song"] != song.name:
         raise ValueError(f"cannot take fingers from {directory}: it rehearsed {config['song']!r}, not {song.name!r}")
     base = config["rehearsal"]["base"]
-    if base.get("kinematic") != kinematic.fingerprint(plan):
+    if not any_plan and base.get("kinematic") != kinematic.fingerprint(plan):
         raise ValueError(f"cannot take fingers from {directory}: it rehearsed on plan {base.get('plan')} "
                          f"(or another calibration), not plan {plan.version}")
     strokes = ckpt.tensors["rehearsal.strokes"].numpy().astype(np.int64).reshape(-1, 3)
@@ -411,7 +416,7 @@ def fingers_of(directory: Path, song, plan: Optional[kinematic.Plan] = None
     # performance of the velocities, which its log records cumulatively.
     rows = [r["step"] for r in checkpoints.read_metrics(Path(directory))]
     found = max(rows[0] - (rows[1] - rows[0]), 0) if len(rows) > 1 else 0
-    source = {"path": str(directory), "created": config.get("created"), "env_steps": found}
+    source = {"path": str(directory), "created": config.get("created"), "plan": base.get("plan"), "env_steps": found}
     return checkpoints.rehearsed_fingering(config), strokes, places, {**(fingers or {}), "from": source}
 
 
@@ -422,14 +427,16 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
     plays it best uncorrected (`choose_fingering`) when `fingering` is auto, its fingers
     first searched for at the rehearsed intensity nearest 1 (`search_fingers`, unless the
     settings ask for no pass), or with the fingers of the earlier rehearsal in
-    `fingers_from` (`fingers_of`: no choice, no search); `on_performance(row)` sees each
-    performance's scores as it is played, `on_fingers(change)` each change of finger the
-    search keeps."""
+    `fingers_from` (`fingers_of`: no choice of fingering; with no pass, no search and a
+    rehearsal on the same plan; else the search starts from its fingers and places, which
+    may have been found on another plan); `on_performance(row)` sees each performance's
+    scores as it is played, `on_fingers(change)` each change of finger the search keeps."""
     plan = plan or kinematic.PLAN
     result = Result(rehearsal=None, plan=plan, settings=settings)
     places = None  # the hand places the search moved (`kinematic.Rehearsal.places`)
     if fingers_from is not None:  # its steps count what finding those fingers took
-        result.fingering, strokes, places, result.fingers = fingers_of(fingers_from, song, plan)
+        result.fingering, strokes, places, result.fingers = fingers_of(fingers_from, song, plan,
+                                                                       any_plan=settings.finger_passes > 0)
         result.fingerings = {result.fingering: None}
         result.env_steps = result.fingers["from"]["env_steps"]
     else:
@@ -438,16 +445,18 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
     envs = _envs(song, settings.intensities, result.fingering)
     first = envs[settings.intensities[0]]
     result.env_spec = checkpoints.env_spec(first)
-    if fingers_from is None:  # the fingering's strokes, searched for better fingers
+    if fingers_from is None:  # the fingering's strokes
         strokes = np.array([(s.finger, s.onset, s.key) for s in
                             kinematic.KinematicPianist(first, plan=plan, fingering=result.fingering).strokes],
                            dtype=np.int64).reshape(-1, 3)
-        if settings.finger_passes:
-            nearest = min(settings.intensities, key=lambda c: abs(c - 1.0))
-            strokes, places, result.fingers, steps = search_fingers(envs[nearest], strokes, plan, result.fingering,
-                                                                    settings.finger_passes, on_fingers,
-                                                                    place_moves=settings.place_moves)
-            result.env_steps += steps
+    if settings.finger_passes:  # searched for better fingers
+        nearest = min(settings.intensities, key=lambda c: abs(c - 1.0))
+        strokes, places, search, steps = search_fingers(envs[nearest], strokes, plan, result.fingering,
+                                                        settings.finger_passes, on_fingers,
+                                                        place_moves=settings.place_moves, places=places)
+        # searched from an earlier rehearsal's fingers: where they came from, and what finding them took
+        result.fingers = search if fingers_from is None else {**search, "from": result.fingers["from"]}
+        result.env_steps += steps
     offsets, leads = [], []
     retimes = settings.max_lead > 0 and settings.iterations > settings.retime_after
     for c in settings.intensities:

@@ -390,8 +390,8 @@ def test_a_search_for_fingers_keeps_what_sounds_more_and_the_rehearsal_replays_i
 
 def test_a_rehearsal_again_with_an_earlier_ones_fingers_plays_them_and_refuses_another_song(rehearsed, capsys, tmp_path):
     song, result, directory = rehearsed
-    again = rehearsal.rehearse(song, rehearsal.Settings(iterations=3, retime_after=1, intensities=(1.0,)),
-                               fingers_from=directory)
+    again = rehearsal.rehearse(song, rehearsal.Settings(iterations=3, retime_after=1, intensities=(1.0,),
+                                                        finger_passes=0), fingers_from=directory)
     assert np.array_equal(again.rehearsal.strokes, result.rehearsal.strokes)
     assert again.fingering == result.fingering and again.fingerings == {result.fingering: None}
     # three performances (no choice of fingering, no search), and those the fixture's fingers
@@ -419,17 +419,50 @@ def test_a_rehearsal_again_with_an_earlier_ones_fingers_plays_them_and_refuses_a
     out = tmp_path / "again"
     assert cli_main(["rehearse", "--song", "nocturne", "--fingers-from", str(directory), "--out", str(out)]) == 2
     assert "not 'nocturne'" in capsys.readouterr().err
-    assert cli_main(["rehearse", "--song", "twinkle", "--fingers-from", str(directory), "--finger-passes", "1",
+    assert cli_main(["rehearse", "--song", "twinkle", "--fingers-from", str(directory), "--fingering", "labels",
                      "--out", str(out)]) == 2
-    assert "give none of --fingering, --finger-passes and --place-moves" in capsys.readouterr().err
+    assert "give no --fingering with it" in capsys.readouterr().err
     assert cli_main(["rehearse", "--song", "twinkle", "--fingers-from", str(directory), "--place-moves",
                      "--out", str(out)]) == 2
-    assert "give none of" in capsys.readouterr().err
+    assert "--place-moves only with --finger-passes" in capsys.readouterr().err
     assert cli_main(["rehearse", "--song", "twinkle", "--fingers-from", str(tmp_path), "--out", str(out)]) == 2
     assert "cannot take fingers from" in capsys.readouterr().err
     assert cli_main(["rehearse", "--song", "twinkle", "--plan", "7", "--fingers-from", str(directory), "--out", str(out)]) == 2
     assert "not plan 7" in capsys.readouterr().err  # its fingers sounded on its own plan
     assert not out.exists()
+
+
+def test_a_search_from_another_plans_rehearsal_starts_from_its_fingers_on_this_plan(rehearsed, capsys, tmp_path):
+    """A rehearsal's fingers sounded on its plan, so another plan takes them only to search
+    again from them: twinkle's labels rehearsed on plan 12 (the fixture), searched on plan 11."""
+    song, result, directory = rehearsed
+    plan = kinematic.PLANS[11]
+    settings = rehearsal.Settings(iterations=1, intensities=(1.0,), finger_passes=1, place_moves=())
+    again = rehearsal.rehearse(song, settings, plan=plan, fingers_from=directory)
+    search = again.fingers
+    assert search["from"]["path"] == str(directory) and search["from"]["plan"] == kinematic.PLAN.version
+    # it started from the fixture's fingers as plan 11 plays them ...
+    env = CantabileEnv(song, TaskConfig(intensity=1.0), seed=0)
+    played = rollout.rollout(env, kinematic.KinematicPianist(env, plan=plan, fingering="labels"), seed=0)
+    scores = played.metrics(with_audio=False)
+    assert search["score_before"] == pytest.approx(scores["note_f1"] + scores["onset_f1"], abs=1e-4)
+    # ... and kept what sounded more there (plan 11 keeps changes of finger on twinkle's labels)
+    assert search["changed"] and search["score_after"] > search["score_before"]
+    fingers = {(int(o), int(k)): int(f) for f, o, k in again.rehearsal.strokes}
+    assert {(c["onset"], c["key"]) for c in search["changed"]} == \
+        {n for n, f in fingers.items() if f != {(int(o), int(k)): int(f) for f, o, k in result.rehearsal.strokes}.get(n)}
+    (performance,) = again.history
+    assert performance["note_f1"] + performance["onset_f1"] == pytest.approx(search["score_after"], abs=1e-4)
+    saved = rehearsal.save(tmp_path / "plan11", song, again)
+    assert checkpoints.read_config(saved)["rehearsal"]["base"]["plan"] == 11
+    # with no search, another plan's fingers are refused, from the API and the CLI alike
+    with pytest.raises(ValueError, match="not plan 11"):
+        rehearsal.rehearse(song, rehearsal.Settings(iterations=1, intensities=(1.0,), finger_passes=0), plan=plan,
+                           fingers_from=directory)
+    out = tmp_path / "refused"
+    assert cli_main(["rehearse", "--song", "twinkle", "--plan", "11", "--fingers-from", str(directory),
+                     "--out", str(out)]) == 2
+    assert "not plan 11" in capsys.readouterr().err and not out.exists()
 
 
 def test_cli_rehearses_on_the_plan_it_is_given(capsys, tmp_path):

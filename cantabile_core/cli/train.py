@@ -1,5 +1,6 @@
 """`cantabile train`, `cantabile rehearse`, `cantabile eval` and `cantabile intensity-sweep`."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -60,7 +61,8 @@ def add_commands(sub) -> None:
                         "velocities are rehearsed (default 1, rehearsal.Settings; 0: play the fingering as it is)")
     p.add_argument("--fingers-from", type=Path, default=None, metavar="DIR",
                    help="rehearse with the fingers an earlier rehearsal of this song on this plan found (its "
-                        "checkpoint directory): no choice of fingering and no search, only the strikes")
+                        "checkpoint directory): no choice of fingering and no search, only the strikes; with "
+                        "--finger-passes, the search starts from its fingers, which may be another plan's")
     p.add_argument("--retime-after", type=int, default=None,
                    help="performances per intensity that correct the velocities alone; the rest also move the "
                         "strikes heard a step or two early or late (default 15, rehearsal.Settings)")
@@ -79,7 +81,7 @@ def add_commands(sub) -> None:
                         "(default -0.02 -0.01 0.01 0.02, rehearsal.Settings; none given: the places stay the plan's)")
     p.add_argument("--plan", type=positive_int, default=None,
                    help="the kept plan of the kinematic pianist to rehearse on (default: the current one); "
-                        "--fingers-from takes a rehearsal on the same plan")
+                        "--fingers-from takes a rehearsal on the same plan, unless --finger-passes searches again")
     p.add_argument("--quiet", action="store_true", help="do not print a line per performance")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=cmd_rehearse)
@@ -165,12 +167,14 @@ def cmd_rehearse(args) -> int:
             what = f"key {change['key']} at step {change['onset']} {was} to finger {change['to']}"
         print(f"fingers: {what}: Note F1 + Onset F1 {change['score']:.3f} ({change['performances']} performances)", flush=True)
 
-    if args.fingers_from is not None and (args.fingering != "auto" or args.finger_passes or args.place_moves is not None):
+    if args.fingers_from is not None and (args.fingering != "auto" or (args.place_moves is not None and not args.finger_passes)):
         raise UsageError("--fingers-from takes the earlier rehearsal's fingering, fingers and hand places: give "
-                         "none of --fingering, --finger-passes and --place-moves with it")
+                         "no --fingering with it, and --place-moves only with --finger-passes (a search from them)")
     if args.fingers_from is not None:
-        try:
-            rehearsal.fingers_of(args.fingers_from, song, plan)  # refused before any performance
+        if not args.finger_passes:  # no search: the earlier rehearsal's fingers as they are
+            settings = dataclasses.replace(settings, finger_passes=0)
+        try:  # refused before any performance
+            rehearsal.fingers_of(args.fingers_from, song, plan, any_plan=settings.finger_passes > 0)
         except ValueError as error:
             raise UsageError(str(error)) from None
     result = rehearsal.rehearse(song, settings, fingering=args.fingering, plan=plan, on_performance=show,
