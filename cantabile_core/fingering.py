@@ -129,6 +129,9 @@ class HandModel:
     reach: float
     no_black: Tuple[int, ...] = ()
     misses: Optional[Tuple[Curve, ...]] = None
+    # Other ways the hand may take a chord (`pose`): per way, the fingers' places with the
+    # wrist turned toward the little finger, which spreads them from the thumb (plan 13).
+    turned: Tuple[Tuple[float, ...], ...] = ()
 
     def lost(self, finger: int, distance: float) -> float:
         """The share of a stroke's frames its finger loses `distance` (m, either way) across
@@ -142,6 +145,31 @@ class HandModel:
             if d < d1:
                 return s0 + (s1 - s0) * (d - d0) / (d1 - d0)
         return points[-1][1]
+
+
+    def pose(self, sounding: Sequence[Tuple[float, int, int]]) -> Tuple[float, int]:
+        """Where the hand takes a chord whose sounding keys are `sounding` ((key y, finger,
+        frames) each): the place (its shift across the keys: the mean of key y less finger
+        place, as every plan places a chord) and the way (-1: the wrist straight; i: turned,
+        `turned[i]`, the way that loses fewest frames by `lost`, where the straight hand
+        loses some and it loses fewer). On nocturne's left-hand sixths (12.9 cm, little
+        finger and thumb), the straight hand leaves each key 1.6 cm from its finger and the
+        thumb sounds nothing; turned 0.3 rad, 0.7 cm, and both sound."""
+        def placed(offsets):
+            place = sum(y - offsets[f] for y, f, _ in sounding) / len(sounding)
+            return place, sum(n * self.lost(f, y - offsets[f] - place) for y, f, n in sounding)
+
+        place, lost = placed(self.offsets) if self.turned and self.misses is not None else (placed(self.offsets)[0], 0)
+        way = -1
+        for i, offsets in enumerate(self.turned if lost else ()):
+            here, loss = placed(offsets)
+            if loss < lost - 1e-9:
+                way, place, lost = i, here, loss
+        return place, way
+
+    def places(self, way: int) -> Tuple[float, ...]:
+        """The fingers' places taken the way `pose` says (-1: the wrist straight)."""
+        return self.offsets if way < 0 else self.turned[way]
 
 
 def _chords(notes: Sequence[HandNote], key_y: np.ndarray) -> List[Tuple[int, List[int]]]:
@@ -221,12 +249,14 @@ def plan_hand(notes: Sequence[HandNote], key_y: np.ndarray, key_black: np.ndarra
                             ordered = sorted(sounding, key=lambda p: offsets[p[1]])
                             if any(y[a] >= y[b] for (a, _), (b, _) in zip(ordered, ordered[1:])):
                                 continue  # a new finger would cross one still holding its key
-                            here = sum(y[i] - offsets[f] for i, f in sounding) / len(sounding)
                             if hand.misses is None:  # as plans 4-10 planned, to the last bit
+                                here = sum(y[i] - offsets[f] for i, f in sounding) / len(sounding)
                                 far = sum(frames[i] for i, f in pairs if abs(y[i] - offsets[f] - here) > hand.reach)
                                 c = cost + left_out + MISS_FRACTION * far + MOVE * abs(here - place)
-                            else:
-                                far = sum(frames[i] * hand.lost(f, y[i] - offsets[f] - here) for i, f in pairs)
+                            else:  # as the pianist will take the chord (`HandModel.pose`)
+                                here, way = hand.pose([(y[i], f, frames[i]) for i, f in sounding])
+                                taken = hand.places(way)
+                                far = sum(frames[i] * hand.lost(f, y[i] - taken[f] - here) for i, f in pairs)
                                 c = cost + left_out + far + MOVE * abs(here - place)
                             if keep_clear is not None:
                                 c += COLLIDE * max(0.0, side * (nearest - here))

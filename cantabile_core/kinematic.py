@@ -182,6 +182,13 @@ class Plan:
     # keys' tops or above: lower, it sounds the black key beside its own as it comes across.
     # None: it settles at once.
     settle_align: Optional[float] = None
+    # Added in plan 13. rad: the wrist turns (WRJ2, toward the little finger) a chord may be
+    # taken with, which spread the fingers from the thumb (at -0.4 the index fingertip moves
+    # 2.7 cm further from the thumb than at 0, the little one 1.9 cm): where the straight
+    # hand loses frames by the `miss_curves`, the turn that loses fewest
+    # (`fingering.HandModel.pose`), for the pianist and the fingering it plans alike.
+    # None: the wrist straight.
+    spread_turns: Optional[Tuple[float, ...]] = None
 
     def fingerprint_text(self) -> str:
         """The settings as the residual fingerprint hashes them: each under its name in
@@ -280,6 +287,15 @@ PLANS[11] = dataclasses.replace(PLANS[10], version=11, miss_curves=(
 # settle on their keys' centre lines, and measured again on plan 12 the file came out
 # byte-identical (`python scripts/calibrate_strike.py --plan 12 --out FILE`).
 PLANS[12] = dataclasses.replace(PLANS[11], version=12, settle_align=0.007)
+# 13: plan 12, and a chord that loses frames at the hand's mean place with the wrist straight
+# may be taken with the wrist turned toward the little finger, 0.15 or 0.3 rad, which
+# spreads the fingers from the thumb (`spread_turns`), where the hand model says that loses
+# fewer (`fingering.HandModel.pose`), for the fingering planned for this hand as for the
+# pianist. Means over c = 0.8-1.2, uncorrected, Note F1 / Onset F1 / Velocity F1: refingered
+# nocturne 0.740 / 0.541 / 0.238 -> 0.737 / 0.606 / 0.304, Clair de Lune 0.849 / 0.520 /
+# 0.211 -> 0.847 / 0.498 / 0.200, twinkle as on plan 12 (no chord of it turns); nocturne
+# with its labels hidden 0.705 / 0.498 / 0.237 -> 0.680 / 0.576 / 0.260 (README).
+PLANS[13] = dataclasses.replace(PLANS[12], version=13, spread_turns=(-0.15, -0.3))
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
 
@@ -352,7 +368,7 @@ class Rehearsal:
     leads: Optional[np.ndarray] = None  # (k, n) int: steps before the written onset its strike starts; None: all 0
     # (m, 3): hand (0 right, 1 left), onset, and how far (m, across the keys, the way the
     # hand's shift grows) the hand's place for its chord at that onset is moved from where
-    # the plan puts it (`KinematicPianist._plan_forearm`); None: no place moved.
+    # the plan puts it (`KinematicPianist._plan_poses`); None: no place moved.
     places: Optional[np.ndarray] = None
 
     def __post_init__(self):
@@ -466,32 +482,37 @@ def strokes_discovered(targets, key_positions: np.ndarray, rest_tips: np.ndarray
     return sorted(strokes, key=lambda s: (s.onset, s.key))
 
 
-def hand_model(press_offsets: np.ndarray, hand: int, plan: Plan) -> fingering_lib.HandModel:
+def hand_model(press_offsets: np.ndarray, hand: int, plan: Plan,
+               turned: Optional[np.ndarray] = None) -> fingering_lib.HandModel:
     """What hand 0 (right) or 1 (left) can play, for the fingering planner: its fingers'
     places across the keys (`press_offsets`' y), the plan's `finger_reach` either side (or,
-    with its `miss_curves`, the thumb's curve and the other fingers'), no black key to the thumb."""
+    with its `miss_curves`, the thumb's curve and the other fingers'), no black key to the
+    thumb, and the other ways it may take a chord (plan 13): `turned` (turns, 10), the
+    fingers' places with the wrist at each of the plan's `spread_turns`."""
     curves = plan.miss_curves
     misses = None if curves is None else (curves[0],) + (curves[1],) * 4
-    return fingering_lib.HandModel(tuple(press_offsets[5 * hand : 5 * hand + 5, 1]), plan.finger_reach,
-                                   no_black=(0,), misses=misses)
+    mine = slice(5 * hand, 5 * hand + 5)
+    return fingering_lib.HandModel(tuple(press_offsets[mine, 1]), plan.finger_reach, no_black=(0,), misses=misses,
+                                   turned=() if turned is None else tuple(tuple(row[mine]) for row in turned))
 
 
 def strokes_planned(targets, key_positions: np.ndarray, key_black: np.ndarray, press_offsets: np.ndarray,
-                    plan: Plan) -> List[Stroke]:
+                    plan: Plan, turned: Optional[np.ndarray] = None) -> List[Stroke]:
     """Fingering planned for this hand model (`fingering.split_hands`, `fingering.plan_hand`):
     each note goes to a hand, then to the finger that loses the fewest frames of sounding
     keys, where a fingertip reaches as far across the keys from its place on the hand
     (`press_offsets`) as the plan's `hand_model` says, and a thumb never takes a black key.
     Notes no finger can play are left out; with the plan's `let_go` (steps), a held key may
     be let go that long before a chord that needs its finger, or the fingers beside it (the
-    stroke ends there)."""
+    stroke ends there). `turned`: the fingers' places with the wrist turned (`hand_model`)."""
     runs = [fingering_lib.HandNote(key, onset, release) for key, onset, release in note_runs(targets.active)]
     key_y = key_positions[:, 1]
     hands = fingering_lib.split_hands(runs, key_y, (float(np.mean(press_offsets[:5, 1])), float(np.mean(press_offsets[5:, 1]))))
     strokes = []
     for hand in (0, 1):
         mine = [n for n, h in zip(runs, hands) if h == hand]
-        planned = fingering_lib.plan_hand(mine, key_y, key_black, hand_model(press_offsets, hand, plan), let_go=plan.let_go)
+        planned = fingering_lib.plan_hand(mine, key_y, key_black, hand_model(press_offsets, hand, plan, turned),
+                                          let_go=plan.let_go)
         for n, finger, release in zip(mine, planned.fingers, planned.releases):
             if finger is not None:
                 strokes.append(Stroke(5 * hand + finger, n.key, n.onset, release, int(targets.onset_velocity[n.onset, n.key])))
@@ -758,7 +779,8 @@ class KinematicPianist:
         elif mode == "refingered":
             self.strokes = self._strokes_refingered(targets)
         elif self.plan.finger_reach is not None:
-            self.strokes = strokes_planned(targets, self.key_points, self.key_is_black, self.press_offsets, self.plan)
+            self.strokes = strokes_planned(targets, self.key_points, self.key_is_black, self.press_offsets, self.plan,
+                                           self.turned_offsets)
         else:
             self.strokes = strokes_discovered(targets, self.key_points, self.press_offsets)
         self.fingering_mode = mode
@@ -768,10 +790,10 @@ class KinematicPianist:
         self._by_finger: List[List[Stroke]] = [[s for s in self.strokes if s.finger == f] for f in range(10)]
         self._lift_steps = self._plan_lifts()
         self._strikes: Dict[Tuple[int, int, float], Strike] = {}
-        self.forearm_plan = self._plan_forearm(targets.steps)
-        """(hand, step, [tx, ty]): where each hand's forearm should be at each step (`_plan_forearm`)"""
+        self.forearm_plan, self.turn_plan = self._plan_poses(targets.steps)
+        """(hand, step, [tx, ty]): where each hand's forearm should be at each step, and
+        (hand, step): its wrist's turn to spread the fingers, rad (`_plan_poses`)"""
         self._nominal = [self._nominal_posture(ik) for ik in self.ik]
-        self._wrj2 = [a.name.split("_A_")[-1] for a in self.ik[0].hand.actuators].index("WRJ2")
         # Per step, the right wrist's turn toward the thumb (rad, added to its posture).
         self._wrist_turn = self._keep_right_clear() if self.plan.wrist_reach is not None else None
         # The slide servo over one control step, x(t + dt) = Phi x(t) + Gamma u: its gain
@@ -793,7 +815,7 @@ class KinematicPianist:
 
     def _plan_lifts(self) -> List[List[int]]:
         """Per finger, the step it lifts off each of its strokes (and turns to the next).
-        The hand's path (`_plan_forearm`) still counts a key free `release_lead` steps
+        The hand's path (`_plan_poses`) still counts a key free `release_lead` steps
         before its release, as every plan did: `hold_to_release` keeps the finger down,
         not the hand in place (a hand leaving sooner lets go by `hold_reach`)."""
         gap = self.plan.hold_to_release
@@ -873,6 +895,25 @@ class KinematicPianist:
         self.rest_tx = [float(ik.coordinates(rest.qpos)[ik.forearm_tx]) for ik in self.ik]
         # Each forearm's place across the keys at rest (where a hand shift of 0 puts it).
         self.rest_forearm_y = [float(rest.xpos[physics.bind(ik.hand.root_body).element_id, 1]) for ik in self.ik]
+        # (turns, 10): the fingers' places across the keys with the wrist at each of the
+        # plan's `spread_turns`, the forearm at rest (press offsets moved as the fingertips move).
+        self._wrj2 = [a.name.split("_A_")[-1] for a in self.ik[0].hand.actuators].index("WRJ2")
+        self.turned_offsets = None
+        if self.plan.spread_turns:
+            rows = []
+            for turn in self.plan.spread_turns:
+                data.qpos[:] = rest.qpos
+                for ik in self.ik:
+                    ik.apply(data.qpos, np.eye(ik.n)[self._wrj2] * turn)
+                mujoco.mj_kinematics(self.model, data)
+                tips = np.concatenate([data.site_xpos[ik.site_ids] for ik in self.ik])
+                rows.append(self.press_offsets[:, 1] + tips[:, 1] - self.rest_tips[:, 1])
+            self.turned_offsets = np.array(rows)
+            data.qpos[:] = rest.qpos
+            # the turns, the straight wrist among them, rising, and the places at each (`finger_offset`)
+            order = np.argsort(np.r_[self.plan.spread_turns, 0.0])
+            self._turn_grid = (np.r_[self.plan.spread_turns, 0.0][order],
+                               np.vstack([self.turned_offsets, self.press_offsets[:, 1]])[order])
 
     def _strokes_refingered(self, targets) -> List[Stroke]:
         """The score's labels choose the hand of every note; the fingers within each hand are
@@ -893,10 +934,10 @@ class KinematicPianist:
         for hand in (1, 0):
             mine = [s for s in labels if (s.finger >= 5) == bool(hand)]
             notes = [fingering_lib.HandNote(s.key, s.onset, s.release) for s in mine]
-            model = hand_model(self.press_offsets, hand, self.plan)
+            model = hand_model(self.press_offsets, hand, self.plan, self.turned_offsets)
             keep_clear = None
             if hand == 0:  # the right hand's place (its shift) stays clear of the left forearm's path
-                limit = self._clear_of_left(self._plan_forearm(targets.steps, strokes))
+                limit = self._clear_of_left(self._plan_poses(targets.steps, strokes)[0])
                 keep_clear = (limit - (self.plan.wrist_reach or 0.0), 1)
             planned = fingering_lib.plan_hand(notes, key_y, self.key_is_black, model, keep_clear=keep_clear,
                                               let_go=self.plan.let_go)
@@ -925,19 +966,22 @@ class KinematicPianist:
         left = (forearm_plan[1, :, 0] - self.rest_tx[1]) * self.tx_sign[1]
         return left + self.rest_forearm_y[1] + FOREARM_CLEARANCE - self.rest_forearm_y[0]
 
-    def _plan_forearm(self, steps: int, strokes: Optional[Sequence[Stroke]] = None) -> np.ndarray:
+    def _plan_poses(self, steps: int, strokes: Optional[Sequence[Stroke]] = None) -> Tuple[np.ndarray, np.ndarray]:
         """(2, steps, 2): where each hand's forearm (tx, ty) should be at each step (after
-        HandelBot's scripted wrist path). A chord's place is the mean of (key y - the
-        finger's place y) over the keys the hand sounds at its onset (the chord's, and those
-        it still holds: a hand holding a key cannot slide, its fingertips grip), with ty at
-        `forearm_ty_thumb` when the thumb plays in it. The hand holds a chord's place while
-        any of its keys is held, then glides (a cosine ramp) to the next chord's place,
-        arriving `arrive_early` steps before it;
+        HandelBot's scripted wrist path), and (2, steps): how far its wrist turns to spread
+        the fingers (rad, WRJ2; plan 13's `spread_turns`, else 0). A chord's place is the
+        mean of (key y - the finger's place y) over the keys the hand sounds at its onset
+        (the chord's, and those it still holds: a hand holding a key cannot slide, its
+        fingertips grip), or from plan 13 the pose the hand model gives (`hand_model`,
+        `fingering.HandModel.pose`), with ty at `forearm_ty_thumb` when the thumb plays in
+        it. The hand holds a chord's place while any of its keys is held, then glides (a
+        cosine ramp) to the next chord's place and turn, arriving `arrive_early` steps before it;
         it leaves no later than `travel_steps` before the next chord, so a held key is let go
         for a leap rather than the leap arriving late. `strokes`: the pianist's own when None,
         and then a chord's place moves as its rehearsal says (`Rehearsal.places`)."""
-        plan = np.zeros((2, steps, 2))
+        plan = np.zeros((2, steps, 3))
         for hand in (0, 1):
+            model = hand_model(self.press_offsets, hand, self.plan, self.turned_offsets) if self.plan.spread_turns else None
             chords: Dict[int, List[Stroke]] = {}
             for s in self.strokes if strokes is None else strokes:
                 if (s.finger >= 5) == bool(hand):
@@ -951,9 +995,15 @@ class KinematicPianist:
             for o in times:
                 held = [s for s in held if s.release - self.plan.release_lead > o] + chords[o]
                 sounding[o] = held
-            places = np.array([[np.mean([self.key_points[s.key, 1] - self.press_offsets[s.finger, 1] for s in sounding[o]]),
+            def pose(chord):
+                if model is None:
+                    return np.mean([self.key_points[s.key, 1] - self.press_offsets[s.finger, 1] for s in chord]), 0.0
+                place, way = model.pose([(self.key_points[s.key, 1], s.finger % 5, s.release - s.onset) for s in chord])
+                return place, 0.0 if way < 0 else self.plan.spread_turns[way]
+
+            places = np.array([[*pose(sounding[o]),
                                 self.plan.forearm_ty_thumb if any(s.finger % 5 == 0 for s in sounding[o]) else self.plan.forearm_ty]
-                               for o in times])
+                               for o in times])[:, [0, 2, 1]]  # place, ty, turn
             if strokes is None and self.rehearsal is not None:  # a place rehearsal moved (`Rehearsal.places`)
                 places[:, 0] += [self.rehearsal.place(hand, o) for o in times]
             free = [max(s.release - self.plan.release_lead for s in chords[o]) for o in times]
@@ -975,7 +1025,8 @@ class KinematicPianist:
             tx = self.rest_tx[hand] + self.tx_sign[hand] * path[:, 0]
             plan[hand, :, 0] = np.clip(tx, ik.low[ik.forearm_tx], ik.high[ik.forearm_tx])
             plan[hand, :, 1] = np.clip(path[:, 1], ik.low[ik.forearm_ty], ik.high[ik.forearm_ty])
-        return plan
+            plan[hand, :, 2] = path[:, 2]
+        return plan[:, :, :2].copy(), plan[:, :, 2].copy()
 
     def _slide_command(self, hand: int, t: int, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
         """The slides' command at step t: the command that, held over this step and the
@@ -1026,10 +1077,19 @@ class KinematicPianist:
         tx = plan[min(t, len(plan) - 1), 0]
         return (tx - self.rest_tx[hand]) * self.tx_sign[hand]
 
+    def finger_offset(self, finger: int, t: int) -> float:
+        """The finger's place on the hand at step t, across the keys (m): its press offset,
+        moved as far as its wrist is planned to turn then (`turn_plan`, plan 13)."""
+        turn = self.turn_plan[finger // 5, min(t, self.turn_plan.shape[1] - 1)]
+        if not turn:
+            return float(self.press_offsets[finger, 1])
+        turns, places = self._turn_grid
+        return float(np.interp(turn, turns, places[:, finger]))
+
     def finger_place(self, finger: int, t: int) -> float:
         """Where the finger is planned to press at step t, across the keys (world y, m): its
-        press offset on the hand plus the hand's planned shift (`hand_shift`)."""
-        return float(self.press_offsets[finger, 1] + self.hand_shift(finger, t))
+        place on the hand (`finger_offset`) plus the hand's planned shift (`hand_shift`)."""
+        return float(self.finger_offset(finger, t) + self.hand_shift(finger, t))
 
     def _out_of_reach(self, stroke: Stroke, t: int) -> bool:
         """Whether the hand has left (or not yet reached) the place it plays `stroke` from."""
@@ -1115,7 +1175,7 @@ class KinematicPianist:
                 point[2] = max(point[2], self.keys_top)  # off its key: not below the black keys' tops yet (`settle_align`)
             return point, "hover", np.nan
         point = self.rest_tips[finger].copy()
-        point[1] += self.hand_shift(finger, t)
+        point[1] += self.hand_shift(finger, t) + self.finger_offset(finger, t) - self.press_offsets[finger, 1]
         point[0] = self.plan.rest_x
         point[2] = self.keys_top + self.plan.hover_height
         return point, "rest", np.nan
@@ -1158,6 +1218,8 @@ class KinematicPianist:
             posture = self._nominal[hand].copy()
             if hand == 0 and self._wrist_turn is not None:  # the wrist reaches where the forearm was held back
                 posture[self._wrj2] += self._wrist_turn[min(t, len(self._wrist_turn) - 1)]
+            posture[self._wrj2] = np.clip(posture[self._wrj2] + self.turn_plan[hand, min(t, self.turn_plan.shape[1] - 1)],
+                                          ik.low[self._wrj2], ik.high[self._wrj2])  # spread the fingers (plan 13)
             posture[[ik.forearm_tx, ik.forearm_ty]] = q[[ik.forearm_tx, ik.forearm_ty]]
             pw = np.full(ik.n, self.plan.posture_weight)
             pw[[ik.forearm_tx, ik.forearm_ty]] = self.plan.fixed_weight

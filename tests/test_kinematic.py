@@ -580,3 +580,30 @@ def test_the_hands_come_down_from_the_reset_pose_without_striking_the_keys_under
         unwritten[plan.version] = [(step, k) for step, k, _, _ in env.task.performance.onsets if k != 15]
     assert len(unwritten[5]) >= 3
     assert unwritten[kinematic.PLAN.version] == []
+
+
+def test_a_sixth_too_wide_for_the_straight_hand_sounds_with_the_wrist_turned():
+    """Plan 13's `spread_turns`: nocturne's left-hand sixth B flat 3 + G4 (keys 37 and 46,
+    12.9 cm) on little finger and thumb. With the wrist straight (plan 12) each key lies 1.6
+    cm from its finger's place and the thumb never sounds its key; turned toward the little
+    finger the fingers spread from the thumb, both keys lie within 1 cm of their places, and
+    both sound for the whole note."""
+    song = tiny_song([(84, 0.0, 0.2, 50, 4), (58, 1.0, 1.6, 64, 9), (67, 1.0, 1.6, 64, 5)])
+    played = {}
+    for version in (12, 13):
+        env = CantabileEnv(song, TaskConfig())
+        env.reset()
+        pianist = kinematic.KinematicPianist(env, plan=kinematic.PLANS[version])
+        off = [abs(pianist.key_points[s.key, 1] - pianist.finger_place(s.finger, 20)) for s in pianist.strokes if s.finger >= 5]
+        down = rollout.rollout(env, pianist).key_states[20:32]
+        played[version] = (pianist.turn_plan[1, 20], max(off), int(down[:, 37].sum()), int(down[:, 46].sum()))
+    turn, off, little, thumb = played[13]
+    assert played[12][0] == 0 and played[12][1] > 0.015 and played[12][3] == 0
+    assert turn in kinematic.PLANS[13].spread_turns and off < 0.01
+    assert little == thumb == 12
+    # a chord the straight hand plays without a loss is not turned: twinkle's fingering
+    # planned for this hand never turns, and plays as on plan 12
+    env = CantabileEnv(songs.load("twinkle"), TaskConfig())
+    pianists = [kinematic.KinematicPianist(env, plan=kinematic.PLANS[v], fingering="refingered") for v in (12, 13)]
+    assert not np.any(pianists[1].turn_plan) and pianists[0].strokes == pianists[1].strokes
+    assert np.array_equal(pianists[0].forearm_plan, pianists[1].forearm_plan)

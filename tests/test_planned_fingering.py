@@ -1,6 +1,8 @@
 """The fingering planned for what the simulated hand can play (`fingering.split_hands`,
 `fingering.plan_hand`), on a few keys a centimetre apart: no simulator."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -102,3 +104,34 @@ def test_each_finger_is_weighed_by_how_far_it_reaches():
     assert curved.lost(2, 0.1) == 0.65, "beyond the last point, the last point's share"
     assert HAND.lost(0, 0.01) == 0.0 and HAND.lost(0, 0.016) == fingering.MISS_FRACTION
     assert fingering.plan_hand(chord, KEY_Y, BLACK, curved).fingers == [1, 4], "the index, not a thumb 1 cm off"
+
+
+def test_a_chord_the_straight_hand_loses_is_taken_the_way_that_loses_fewest():
+    # plan 13's `spread_turns`: turned, the hand's fingers sit further from its thumb
+    thumb, finger = ((0.005, 0.0), (0.0075, 0.8)), ((0.015, 0.0), (0.02, 0.65))
+    spread = (0.0, 0.025, 0.05, 0.075, 0.1)  # the fingers 2.5 cm apart, not 2
+    wider = (0.0, 0.02125, 0.0425, 0.06375, 0.085)
+    hand = HandModel(HAND.offsets, HAND.reach, HAND.no_black, misses=(thumb,) + (finger,) * 4, turned=(wider, spread))
+    # keys 0 and 5 (10 cm) on thumb and little finger: straight, each 1 cm off its finger,
+    # and the thumb loses its frames; turned a little, 7.5 mm, and it still does; turned
+    # the most, both are on their keys
+    place, way = hand.pose([(KEY_Y[0], 0, 10), (KEY_Y[5], 4, 10)])
+    assert (place, way) == (pytest.approx(0.0), 1) and hand.places(way) == spread
+    assert hand.places(-1) == HAND.offsets
+    # of two ways that lose nothing, the first (a plan lists its turns from the least)
+    enough = (0.0, 0.0225, 0.045, 0.0675, 0.09)  # 5 mm off each
+    assert dataclasses.replace(hand, turned=(enough, spread)).pose([(KEY_Y[0], 0, 10), (KEY_Y[5], 4, 10)]) == \
+        (pytest.approx(0.005), 0)
+    # a chord the straight hand plays without a loss stays straight, at its mean place
+    assert hand.pose([(KEY_Y[0], 0, 10), (KEY_Y[4], 4, 10)]) == (pytest.approx(0.0), -1)
+    assert hand.pose([(KEY_Y[2], 1, 10)]) == (pytest.approx(0.02), -1)
+    # with no other way, or no curves to weigh one by, the straight mean place
+    assert HandModel(HAND.offsets, HAND.reach, misses=hand.misses).pose([(KEY_Y[0], 0, 10), (KEY_Y[5], 4, 10)]) == \
+        (pytest.approx(0.01), -1)
+    assert HandModel(HAND.offsets, HAND.reach, turned=(spread,)).pose([(KEY_Y[0], 0, 10), (KEY_Y[5], 4, 10)])[1] == -1
+    # the planner weighs a chord as the hand will take it: keys 0 and 6 (12 cm), which the
+    # straight hand plays only 2 cm off both fingers and so leaves a note out of
+    chord = [HandNote(0, 0, 10), HandNote(6, 0, 10)]
+    assert fingering.plan_hand(chord, KEY_Y, BLACK, hand).fingers == [0, 4]
+    straight = HandModel(HAND.offsets, HAND.reach, misses=hand.misses)
+    assert None in fingering.plan_hand(chord, KEY_Y, BLACK, straight).fingers

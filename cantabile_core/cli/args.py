@@ -12,7 +12,7 @@ EXIT_BAD_INPUT = 2
 # rollout.UNTRAINED_POLICIES' names, without importing the simulator for --help (a test checks they agree)
 UNTRAINED_POLICY_NAMES = ("zero", "random", "kinematic", "kinematic_plan2", "kinematic_plan3", "kinematic_plan4",
                           "kinematic_plan5", "kinematic_plan6", "kinematic_plan7", "kinematic_plan8",
-                          "kinematic_plan9", "kinematic_plan10", "kinematic_plan11")
+                          "kinematic_plan9", "kinematic_plan10", "kinematic_plan11", "kinematic_plan12")
 
 
 class UsageError(Exception):
