@@ -115,7 +115,8 @@ def time_fingering(pianist) -> dict:
     nearest fingertip."""
     targets = pianist.task.targets
     start = time.perf_counter()
-    kinematic.strokes_planned(targets, pianist.key_points, pianist.key_is_black, pianist.press_offsets, kinematic.PLAN)
+    kinematic.strokes_planned(targets, pianist.key_points, pianist.key_is_black, pianist.press_offsets, pianist.plan,
+                              pianist.turned_offsets)
     middle = time.perf_counter()
     kinematic.strokes_discovered(targets, pianist.key_points, pianist.press_offsets)
     end = time.perf_counter()

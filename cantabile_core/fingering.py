@@ -151,15 +151,19 @@ class HandModel:
         """Where the hand takes a chord whose sounding keys are `sounding` ((key y, finger,
         frames) each): the place (its shift across the keys: the mean of key y less finger
         place, as every plan places a chord) and the way (-1: the wrist straight; i: turned,
-        `turned[i]`, the way that loses fewest frames by `lost`, where the straight hand
-        loses some and it loses fewer). On nocturne's left-hand sixths (12.9 cm, little
-        finger and thumb), the straight hand leaves each key 1.6 cm from its finger and the
-        thumb sounds nothing; turned 0.3 rad, 0.7 cm, and both sound."""
+        `turned[i]`, the way that loses fewest frames by `lost`, for a chord the thumb plays
+        in that the straight hand loses frames of, where it loses fewer). On nocturne's
+        left-hand sixths (12.9 cm, little finger and thumb), the straight hand leaves each key
+        1.6 cm from its finger and the thumb sounds nothing; turned 0.3 rad, 0.7 cm, and both
+        sound. A turn moves the other fingers much alike (the index 0.8 cm more than the
+        little finger at 0.4 rad), so a chord without the thumb stays straight: turned as well,
+        Clair de Lune with its labels hidden lost 0.04 Note F1."""
         def placed(offsets):
             place = sum(y - offsets[f] for y, f, _ in sounding) / len(sounding)
             return place, sum(n * self.lost(f, y - offsets[f] - place) for y, f, n in sounding)
 
-        place, lost = placed(self.offsets) if self.turned and self.misses is not None else (placed(self.offsets)[0], 0)
+        turns = self.turned and self.misses is not None and any(f == 0 for _, f, _ in sounding)
+        place, lost = placed(self.offsets) if turns else (placed(self.offsets)[0], 0)
         way = -1
         for i, offsets in enumerate(self.turned if lost else ()):
             here, loss = placed(offsets)

@@ -185,9 +185,9 @@ class Plan:
     # Added in plan 13. rad: the wrist turns (WRJ2, toward the little finger) a chord may be
     # taken with, which spread the fingers from the thumb (at -0.4 the index fingertip moves
     # 2.7 cm further from the thumb than at 0, the little one 1.9 cm): where the straight
-    # hand loses frames by the `miss_curves`, the turn that loses fewest
-    # (`fingering.HandModel.pose`), for the pianist and the fingering it plans alike.
-    # None: the wrist straight.
+    # hand loses frames of a chord the thumb plays in by the `miss_curves`, the turn that
+    # loses fewest (`fingering.HandModel.pose`), for the pianist and the fingering it plans
+    # alike. None: the wrist straight.
     spread_turns: Optional[Tuple[float, ...]] = None
 
     def fingerprint_text(self) -> str:
@@ -287,14 +287,18 @@ PLANS[11] = dataclasses.replace(PLANS[10], version=11, miss_curves=(
 # settle on their keys' centre lines, and measured again on plan 12 the file came out
 # byte-identical (`python scripts/calibrate_strike.py --plan 12 --out FILE`).
 PLANS[12] = dataclasses.replace(PLANS[11], version=12, settle_align=0.007)
-# 13: plan 12, and a chord that loses frames at the hand's mean place with the wrist straight
-# may be taken with the wrist turned toward the little finger, 0.15 or 0.3 rad, which
-# spreads the fingers from the thumb (`spread_turns`), where the hand model says that loses
-# fewer (`fingering.HandModel.pose`), for the fingering planned for this hand as for the
-# pianist. Means over c = 0.8-1.2, uncorrected, Note F1 / Onset F1 / Velocity F1: refingered
-# nocturne 0.740 / 0.541 / 0.238 -> 0.737 / 0.606 / 0.304, Clair de Lune 0.849 / 0.520 /
-# 0.211 -> 0.847 / 0.498 / 0.200, twinkle as on plan 12 (no chord of it turns); nocturne
-# with its labels hidden 0.705 / 0.498 / 0.237 -> 0.680 / 0.576 / 0.260 (README).
+# 13: plan 12, and a chord with the thumb that loses frames at the hand's mean place with
+# the wrist straight may be taken with the wrist turned toward the little finger, 0.15 or
+# 0.3 rad, which spreads the fingers from the thumb (`spread_turns`), where the hand model
+# says that loses fewer (`fingering.HandModel.pose`), for the fingering planned for this
+# hand as for the pianist. In a song made of nocturne's left-hand sixth B flat 3 + G4 (12.9
+# cm), plan 12's thumb never sounds its key; here both sound the whole note. Means over c =
+# 0.8-1.2, uncorrected, Note F1 / Onset F1 / Velocity F1: nocturne refingered 0.740 / 0.541 /
+# 0.238 -> 0.737 / 0.606 / 0.304, labelled 0.642 / 0.467 / 0.193 -> 0.669 / 0.505 / 0.214,
+# with its labels hidden 0.705 / 0.498 / 0.237 -> 0.680 / 0.576 / 0.260; Clair de Lune
+# labelled 0.701 / 0.644 / 0.283 -> 0.674 / 0.634 / 0.228, twinkle labelled 0.917 / 0.799 /
+# 0.468 -> 0.919 / 0.822 / 0.455; Clair de Lune refingered and with its labels hidden, and
+# twinkle refingered and with its labels hidden, play as on plan 12 (README).
 PLANS[13] = dataclasses.replace(PLANS[12], version=13, spread_turns=(-0.15, -0.3))
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 

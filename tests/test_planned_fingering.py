@@ -122,6 +122,8 @@ def test_a_chord_the_straight_hand_loses_is_taken_the_way_that_loses_fewest():
     enough = (0.0, 0.0225, 0.045, 0.0675, 0.09)  # 5 mm off each
     assert dataclasses.replace(hand, turned=(enough, spread)).pose([(KEY_Y[0], 0, 10), (KEY_Y[5], 4, 10)]) == \
         (pytest.approx(0.005), 0)
+    # without the thumb a chord stays straight: a turn moves the other fingers much alike
+    assert hand.pose([(KEY_Y[1], 1, 10), (KEY_Y[6], 4, 10)]) == (pytest.approx(0.02), -1)
     # a chord the straight hand plays without a loss stays straight, at its mean place
     assert hand.pose([(KEY_Y[0], 0, 10), (KEY_Y[4], 4, 10)]) == (pytest.approx(0.0), -1)
     assert hand.pose([(KEY_Y[2], 1, 10)]) == (pytest.approx(0.02), -1)
