@@ -298,7 +298,8 @@ PLANS[12] = dataclasses.replace(PLANS[11], version=12, settle_align=0.007)
 # with its labels hidden 0.705 / 0.498 / 0.237 -> 0.680 / 0.576 / 0.260; Clair de Lune
 # labelled 0.701 / 0.644 / 0.283 -> 0.674 / 0.634 / 0.228, twinkle labelled 0.917 / 0.799 /
 # 0.468 -> 0.919 / 0.822 / 0.455; Clair de Lune refingered and with its labels hidden, and
-# twinkle refingered and with its labels hidden, play as on plan 12 (README).
+# twinkle refingered and with its labels hidden, play as on plan 12 (README). It plays on
+# plan 7's strike calibration (measured again on plan 13, the file came out byte-identical).
 PLANS[13] = dataclasses.replace(PLANS[12], version=13, spread_turns=(-0.15, -0.3))
 PLAN = PLANS[max(PLANS)]  # the pianist that plays when none is named, and that new residuals train on
 
