@@ -445,10 +445,19 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
     envs = _envs(song, settings.intensities, result.fingering)
     first = envs[settings.intensities[0]]
     result.env_spec = checkpoints.env_spec(first)
+    planned = np.array([(s.finger, s.onset, s.key) for s in
+                        kinematic.KinematicPianist(first, plan=plan, fingering=result.fingering).strokes],
+                       dtype=np.int64).reshape(-1, 3)
     if fingers_from is None:  # the fingering's strokes
-        strokes = np.array([(s.finger, s.onset, s.key) for s in
-                            kinematic.KinematicPianist(first, plan=plan, fingering=result.fingering).strokes],
-                           dtype=np.int64).reshape(-1, 3)
+        strokes = planned
+    elif settings.finger_passes:
+        # Searched from an earlier rehearsal's fingers: the notes this plan's fingering plays
+        # that it left out (another plan's fingering leaves out other notes) start on this one's.
+        have = {(int(o), int(k)) for _, o, k in strokes}
+        added = planned[[(int(o), int(k)) not in have for _, o, k in planned]]
+        strokes = np.vstack([strokes, added])
+        strokes = strokes[np.lexsort((strokes[:, 2], strokes[:, 1]))]
+        result.fingers["from"]["added"] = len(added)
     if settings.finger_passes:  # searched for better fingers
         nearest = min(settings.intensities, key=lambda c: abs(c - 1.0))
         strokes, places, search, steps = search_fingers(envs[nearest], strokes, plan, result.fingering,

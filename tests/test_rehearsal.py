@@ -1,5 +1,6 @@
 """Rehearsal (`rehearsal.py`): corrections learnt by playing a song, kept as a checkpoint."""
 
+import dataclasses
 import json
 import shutil
 
@@ -455,6 +456,22 @@ def test_a_search_from_another_plans_rehearsal_starts_from_its_fingers_on_this_p
     assert performance["note_f1"] + performance["onset_f1"] == pytest.approx(search["score_after"], abs=1e-4)
     saved = rehearsal.save(tmp_path / "plan11", song, again)
     assert checkpoints.read_config(saved)["rehearsal"]["base"]["plan"] == 11
+    assert search["from"]["added"] == 0  # every note plan 11's fingering plays, the fixture played
+    # A note the earlier rehearsal did not play (another plan's fingering leaves out other
+    # notes) and this plan's fingering plays starts on this plan's finger.
+    kept = result.rehearsal
+    partial = rehearsal.Result(rehearsal=kinematic.Rehearsal(kept.intensities, kept.strokes[1:], kept.offsets[:, 1:]),
+                               history=result.history, fingering=result.fingering, plan=result.plan,
+                               settings=result.settings, env_spec=result.env_spec, fingerings=result.fingerings)
+    rehearsal.save(tmp_path / "partial", song, partial)
+    finger, onset, key = (int(x) for x in kept.strokes[0])
+    with pytest.raises(ValueError, match="rehearsed on other strokes"):  # played as it is, it lacks the note
+        rollout.build_policy(tmp_path / "partial", song, 1.0)
+    from_partial = rehearsal.rehearse(song, dataclasses.replace(settings, iterations=1), plan=plan,
+                                      fingers_from=tmp_path / "partial")
+    assert from_partial.fingers["from"]["added"] == 1
+    played = {(int(o), int(k)): int(f) for f, o, k in from_partial.rehearsal.strokes}
+    assert (onset, key) in played and len(played) == len(kept.strokes)
     # with no search, another plan's fingers are refused, from the API and the CLI alike
     with pytest.raises(ValueError, match="not plan 11"):
         rehearsal.rehearse(song, rehearsal.Settings(iterations=1, intensities=(1.0,), finger_passes=0), plan=plan,
