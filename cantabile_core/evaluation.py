@@ -32,6 +32,25 @@ def method_label(config: dict) -> str:
     return label + ("_ot" if "labels hidden" in str(config.get("fingering", "")) else "")
 
 
+# Policies that are the kinematic pianist refined (`method_label`): rehearsed, or a residual
+# on it or on a rehearsal. Each is scored in RESULTS.md against the pianist it refines.
+REFINES_KINEMATIC = ("kinematic_rehearsed", "residual_kinematic", "residual_rehearsed")
+
+
+def default_policy(note_f1: Dict[str, float], methods: Dict[str, str]) -> Optional[str]:
+    """The policy the studio plays a song with by default, of those scored (id -> Note F1 at
+    c = 1, `methods`: id -> `method_label`): of those that refine the kinematic pianist, the
+    one with the highest Note F1; where none is scored, the highest of all (the kinematic
+    pianist among them); None when nothing is. The refined ones come first because they are
+    the kinematic pianist with its strikes, fingers or fingertips corrected, and where the
+    plain pianist scores as high on Note F1 (twinkle at c = 1: 0.914 on plan 13 against its
+    plan-8 rehearsal's 0.913) the rehearsal still plays the dynamics it was rehearsed for
+    (Velocity F1 0.686 against 0.412)."""
+    refined = {k: v for k, v in note_f1.items() if methods.get(k) in REFINES_KINEMATIC}
+    pool = refined or note_f1
+    return max(pool, key=pool.get) if pool else None
+
+
 def checkpoint_env(song, ckpt: checkpoints.Checkpoint, intensity: float = 1.0, seed: int = 0) -> CantabileEnv:
     """The task a checkpoint's policy plays in (its fingering mode, its look-ahead, ...) on
     `song` at intensity c; EvalError when the song cannot host it."""

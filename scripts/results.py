@@ -423,14 +423,19 @@ def default_policy_note(data) -> str:
             best = max(trained, key=lambda r: r["note_f1"])
             pairs.append(f"{song} {_f(kin['note_f1'])} against {_f(best['note_f1'])} ({best['method']})")
     for song, scores in note_f1_scores(data).items():
-        if scores:
-            pick = max(scores, key=scores.get)
+        methods = {f"shipped:{Path(r['checkpoint']).name}": r["method"] for r in data["songs"][song]["rows"]
+                   if r.get("checkpoint")}
+        pick = evaluation.default_policy(scores, {"kinematic": "kinematic", **methods})
+        if pick is not None:
             name = "the kinematic pianist" if pick == "kinematic" else f"`{pick.split(':', 1)[1]}`"
             defaults.append(f"{song} {name} ({_f(scores[pick])})")
     return (
-        "The studio (`studio.library.Library.default_policy`) plays, of the kinematic pianist and the policies "
-        "shipped for the song, the one with the highest Note F1 here (`checkpoints/<song>/note_f1.json`, "
-        "written with this file): " + "; ".join(defaults) + ". The kinematic pianist plays every song, uploads "
+        "The studio (`studio.library.Library.default_policy`, `evaluation.default_policy`) plays, of the "
+        "policies shipped for the song that refine the kinematic pianist (a rehearsal, a residual on it), the one "
+        "with the highest Note F1 here, and where none ships the highest of the kinematic pianist and the "
+        "shipped policies (`checkpoints/<song>/note_f1.json`, written with this file): " + "; ".join(defaults)
+        + ". A refined one keeps the default where the plain pianist, on a later plan, scores as high on Note F1: "
+        "it plays the dynamics it was rehearsed or trained for. The kinematic pianist plays every song, uploads "
         "included, from the first second and with no checkpoint, and is the default where nothing ships. "
         "Note F1 of the kinematic pianist against the best shipped policy trained from scratch: "
         + ("; ".join(pairs) if pairs else "no song has both") + "."

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
 from cantabile_core import checkpoints, songs
-from cantabile_core.evaluation import method_label
+from cantabile_core.evaluation import default_policy, method_label
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_DIR = REPO_ROOT / "checkpoints"
@@ -309,16 +309,20 @@ class Library:
         raise UnknownName(f"unknown policy {policy_id!r} for {song_name}; valid: {valid}")
 
     def default_policy(self, song_name: str) -> PolicyEntry:
-        """A checkpoint given on the command line; else, of the kinematic pianist and the
-        shipped policies, the one with the highest Note F1 on the song (at c = 1, as
-        `scripts/results.py` measured it into the song's note_f1.json); else the kinematic
-        pianist, which plays every song, uploads included, from the first second."""
+        """A checkpoint given on the command line; else, by the Note F1 on the song at c = 1
+        that `scripts/results.py` measured into the song's note_f1.json, the shipped policy
+        that refines the kinematic pianist (a rehearsal, a residual) with the highest, or
+        where none ships, the highest of the kinematic pianist and the shipped policies
+        (`evaluation.default_policy`); else the kinematic pianist, which plays every song,
+        uploads included, from the first second."""
         entries = self._policies(song_name)
         for e in entries:
             if e.id == "cli":
                 return e
         scores = self.note_f1(song_name)
-        return max((e for e in entries if e.id in scores), key=lambda e: scores[e.id], default=KINEMATIC)
+        listed = {e.id: e for e in entries if e.id in scores}
+        pick = default_policy({k: scores[k] for k in listed}, {k: e.method for k, e in listed.items()})
+        return listed[pick] if pick is not None else KINEMATIC
 
     def note_f1(self, song_name: str) -> Dict[str, float]:
         """The measured Note F1 per policy id for a song with shipped results ({} if none)."""

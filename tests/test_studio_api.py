@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import shutil
 import threading
 import time
 from pathlib import Path
@@ -63,8 +64,8 @@ def test_state_and_roll(client, studio):
     assert client.post("/api/control", json={"action": "play"}).json()["waiting"] is False
     assert state["song"] == "twinkle" and state["steps"] == 158
     # Twinkle's rehearsal ships (the score-driven pianist, its strikes corrected and three notes
-    # moved to other fingers, no network); its Note F1 is the highest (0.913 against the kinematic
-    # pianist's 0.890, note_f1.json), so it plays by default, and the kinematic pianist is offered.
+    # moved to other fingers, no network); it refines the kinematic pianist, so it plays by
+    # default (`evaluation.default_policy`), and the kinematic pianist is offered.
     assert state["policy"] == "shipped:kinematic_rehearsed" and state["has_policy"]
     offered = {p["id"]: p["label"] for p in studio.library.as_dicts("twinkle")}
     assert "kinematic" in offered and "3 notes moved to other fingers" in offered["shipped:kinematic_rehearsed"]
@@ -524,12 +525,24 @@ def test_a_long_songs_roll_is_sent_a_window_at_a_time(tmp_path):
 
 def test_the_default_policy_is_the_one_with_the_highest_measured_note_f1(tmp_path):
     library = Library(tmp_path, None)
-    for song in ("nocturne", "clair_de_lune"):  # scripts/results.py measured these into note_f1.json
+    refined = ("kinematic_rehearsed", "residual_kinematic", "residual_rehearsed")
+    for song in ("nocturne", "clair_de_lune", "twinkle"):  # scripts/results.py measured these into note_f1.json
         scores = library.note_f1(song)
-        assert {"kinematic", "shipped:residual_kinematic"} <= set(scores), song
-        assert library.default_policy(song).id == max(scores, key=scores.get), song
-    scores = library.note_f1("twinkle")  # only its rehearsal ships
-    assert library.default_policy("twinkle").id == max(scores, key=scores.get)
+        assert "kinematic" in set(scores) and any(k.startswith("shipped:kinematic_rehearsed") for k in scores), song
+        methods = {e.id: e.method for e in library.policies(song)}
+        best = max((k for k in scores if methods[k] in refined), key=scores.get)  # of those refining the pianist
+        assert library.default_policy(song).id == best, song
+    # twinkle's plan-8 rehearsal plays by default, though the plain pianist on plan 13 scores
+    # as high on Note F1 (0.914 against 0.913): it plays the dynamics it was rehearsed for
+    scores = library.note_f1("twinkle")
+    assert scores["kinematic"] >= scores["shipped:kinematic_rehearsed"] - 0.005
+    # where nothing refining the pianist ships, the highest of all, the plain pianist among them
+    only_e2e = tmp_path / "e2e-shipped" / "nocturne"
+    shutil.copytree(ROOT / "checkpoints" / "nocturne" / "e2e", only_e2e / "e2e")
+    (only_e2e / "note_f1.json").write_text(json.dumps({"kinematic": 0.6, "shipped:e2e": 0.3}))
+    assert Library(tmp_path, None, shipped_dir=tmp_path / "e2e-shipped").default_policy("nocturne").id == "kinematic"
+    (only_e2e / "note_f1.json").write_text(json.dumps({"kinematic": 0.6, "shipped:e2e": 0.7}))
+    assert Library(tmp_path, None, shipped_dir=tmp_path / "e2e-shipped").default_policy("nocturne").id == "shipped:e2e"
     nothing = Library(tmp_path, None, shipped_dir=tmp_path / "nothing-shipped")
     assert nothing.default_policy("twinkle").id == "kinematic"  # a song with no shipped checkpoints
     shipped = tmp_path / "shipped" / "nocturne"
