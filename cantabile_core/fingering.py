@@ -159,16 +159,20 @@ class HandModel:
         little finger at 0.4 rad), so a chord without the thumb stays straight: turned as well,
         Clair de Lune with its labels hidden lost 0.04 Note F1."""
         def placed(offsets):
-            place = sum(y - offsets[f] for y, f, _ in sounding) / len(sounding)
-            return place, sum(n * self.lost(f, y - offsets[f] - place) for y, f, n in sounding)
+            return sum(y - offsets[f] for y, f, _ in sounding) / len(sounding)
 
-        turns = self.turned and self.misses is not None and any(f == 0 for _, f, _ in sounding)
-        place, lost = placed(self.offsets) if turns else (placed(self.offsets)[0], 0)
-        way = -1
+        def loss(offsets, place):
+            return sum(n * self.lost(f, y - offsets[f] - place) for y, f, n in sounding)
+
+        place, way = placed(self.offsets), -1
+        if not (self.turned and self.misses is not None and any(f == 0 for _, f, _ in sounding)):
+            return place, way  # the planner's inner loop: no loss to weigh
+        lost = loss(self.offsets, place)
         for i, offsets in enumerate(self.turned if lost else ()):
-            here, loss = placed(offsets)
-            if loss < lost - 1e-9:
-                way, place, lost = i, here, loss
+            here = placed(offsets)
+            turned_loss = loss(offsets, here)
+            if turned_loss < lost - 1e-9:
+                way, place, lost = i, here, turned_loss
         return place, way
 
     def places(self, way: int) -> Tuple[float, ...]:

@@ -1006,9 +1006,12 @@ class KinematicPianist:
                 place, way = model.pose([(self.key_points[s.key, 1], s.finger % 5, s.release - s.onset) for s in chord])
                 return place, 0.0 if way < 0 else self.plan.spread_turns[way]
 
-            places = np.array([[*pose(sounding[o]),
-                                self.plan.forearm_ty_thumb if any(s.finger % 5 == 0 for s in sounding[o]) else self.plan.forearm_ty]
-                               for o in times])[:, [0, 2, 1]]  # place, ty, turn
+            rows = []  # per chord: place, ty, turn
+            for o in times:
+                place, turn = pose(sounding[o])
+                ty = self.plan.forearm_ty_thumb if any(s.finger % 5 == 0 for s in sounding[o]) else self.plan.forearm_ty
+                rows.append([place, ty, turn])
+            places = np.array(rows)
             if strokes is None and self.rehearsal is not None:  # a place rehearsal moved (`Rehearsal.places`)
                 places[:, 0] += [self.rehearsal.place(hand, o) for o in times]
             free = [max(s.release - self.plan.release_lead for s in chords[o]) for o in times]

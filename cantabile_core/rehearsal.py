@@ -445,10 +445,11 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
     envs = _envs(song, settings.intensities, result.fingering)
     first = envs[settings.intensities[0]]
     result.env_spec = checkpoints.env_spec(first)
-    planned = np.array([(s.finger, s.onset, s.key) for s in
-                        kinematic.KinematicPianist(first, plan=plan, fingering=result.fingering).strokes],
-                       dtype=np.int64).reshape(-1, 3)
-    if fingers_from is None:  # the fingering's strokes
+    if fingers_from is None or settings.finger_passes:  # the fingering's strokes
+        planned = np.array([(s.finger, s.onset, s.key) for s in
+                            kinematic.KinematicPianist(first, plan=plan, fingering=result.fingering).strokes],
+                           dtype=np.int64).reshape(-1, 3)
+    if fingers_from is None:
         strokes = planned
     elif settings.finger_passes:
         # Searched from an earlier rehearsal's fingers: the notes this plan's fingering plays
