@@ -21,6 +21,18 @@ so the performance keeps wandering (at tolerance 2, nocturne's strikes within 8 
 A stroke that was sounding on time and is lost after its own correction goes back to the
 last aim at which it sounded, and its gain halves (a different strike can land late).
 
+A correction changes its neighbours' context too: a louder strike catches the keys beside
+its own, a strike from another height lets the hand arrive otherwise for the next. With
+`Settings.protect_window` a correction is judged by the performance after it: one followed,
+within its hand and a few steps, by a stroke lost from its step that was not itself
+corrected, or by a key sounding beside its own that no note asks for and that did not sound
+before (`harmful`), goes back too; with `Settings.revert_gain` 0, a stroke sent back is
+corrected no more. On nocturne's plan-13 fingers at c = 1, the first correction lost 10 of
+the 82 strikes in their step, 7 to their own correction and 3 to a neighbour's, and the
+later ones sounded keys no note asks for, 22 in the end against 11 uncorrected; with a
+window of 3 steps and gain 0 the performances from the fifth on kept 78-81 strikes in their
+step and Onset F1 0.74-0.76, against 0.66-0.74 (README).
+
 After `Settings.retime_after` performances it starts again from the best so far and also
 corrects when each strike starts. A stroke whose key sounded d steps from its written step
 (|d| <= 2, `stroke_timing`) starts its strike d steps sooner in the next
@@ -102,6 +114,11 @@ TIMING_WINDOW = 2
 MAX_PLACE_MOVE = 0.05
 
 
+# keys: a key sounding that no note asks for, this near a stroke's own key, may be one its
+# strike caught (`Settings.protect_window`).
+NEIGHBOUR_KEYS = 2
+
+
 @dataclass(frozen=True)
 class Settings:
     """How a song is rehearsed (the velocity settings were chosen on nocturne and Clair de
@@ -140,6 +157,18 @@ class Settings:
     # the best performance on the score alone: from the best with the weight, the kept
     # performances sounded fewer onsets on time at the same slope (a session-33 trial).
     loudness_weight: float = 2.0
+    # steps: a correction is also judged by what it did around it. When, in the performance
+    # after it, a stroke of the same hand due up to this many steps after it (or at once) is
+    # lost from its step while its own aim and lead stayed, or a key within `NEIGHBOUR_KEYS`
+    # of its own sounds from a step before it to this many after that no note asks for and
+    # that did not sound so before, the correction goes back (0: only a stroke's own loss
+    # sends it back). On nocturne's plan-13 fingers the first correction of the velocities
+    # cost 10 of the 82 strikes in their step, and the corrections after it sounded 11 keys
+    # more that no note asks for, a louder strike catching the keys beside its own (session 37).
+    protect_window: int = 0
+    # What a stroke's gain is multiplied by each time its correction goes back (its own
+    # stroke lost from its step, or `protect_window`); 0: it is corrected no more.
+    revert_gain: float = 0.5
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -152,6 +181,10 @@ class Settings:
             raise ValueError(f"retime_after must be at least 1, got {self.retime_after}")
         if self.loudness_weight < 0:
             raise ValueError(f"loudness_weight must be at least 0, got {self.loudness_weight:g}")
+        if self.protect_window < 0:
+            raise ValueError(f"protect_window must be at least 0 steps, got {self.protect_window}")
+        if not 0 <= self.revert_gain <= 1:
+            raise ValueError(f"revert_gain must be in [0, 1], got {self.revert_gain:g}")
         if self.retime_softest <= 0:
             raise ValueError(f"retime_softest must be above 0, got {self.retime_softest:g}")
         if not 0 <= self.max_lead <= TIMING_WINDOW:
@@ -216,6 +249,20 @@ def loudness(pianist: kinematic.KinematicPianist, errors: Dict[tuple, Optional[f
     asked = commanded(pianist, intensity)
     heard = [(asked[k], asked[k] + e) for k, e in errors.items() if e is not None]
     return sum(v for _, v in heard) / sum(g for g, _ in heard) if heard else None
+
+
+def harmful(corrected: Sequence[tuple], lost: Sequence[tuple], unwritten: Sequence[Tuple[int, int]],
+            window: int) -> set:
+    """The corrections (strokes (finger, onset, key) corrected for the last performance)
+    that it judges harmful (`Settings.protect_window`): those of the hand of a stroke `lost`
+    from its step (one that sounded in it the performance before and was not corrected),
+    due 0 to `window` steps before it, and those with an `unwritten` sounding (step, key),
+    new in the last performance, within `NEIGHBOUR_KEYS` of their key from a step before
+    them to `window` after (their own key a step late aside: that is the stroke itself, late)."""
+    return {k for k in corrected
+            if any(j[0] // 5 == k[0] // 5 and 0 <= j[1] - k[1] <= window for j in lost)
+            or any(abs(key - k[2]) <= NEIGHBOUR_KEYS and -1 <= step - k[1] <= window and (step, key) != (k[1] + 1, k[2])
+                   for step, key in unwritten)}
 
 
 def score(metrics: dict) -> float:
@@ -482,10 +529,15 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
         settled = set()  # strokes lost when their lead moved: it moves no more
         best = None  # the performance kept: (its score less the loudness weight's term, aims, leads, index)
         start = None  # the one the strike times are rehearsed from: the same on its score alone
+        corrected: Dict[tuple, Tuple[float, int]] = {}  # strokes corrected for this performance -> their (aim, lead) before
+        on_time_before: set = set()  # the strokes that sounded in their step in the last performance
+        unwritten_before: set = set()  # the soundings (step, key) no note asks for in the last performance
+        written = {(onset, key) for key, onset, _ in kinematic.note_runs(env.task.targets.active)}
         for iteration in range(settings.iterations):
             retiming = iteration >= settings.retime_after and settings.max_lead > 0
             if iteration == settings.retime_after:  # the strike times, from the best velocities so far
                 aim, lead = dict(start[1]), dict(start[2])
+                corrected, on_time_before, unwritten_before = {}, set(), set()
             pianist.rehearsal = kinematic.Rehearsal(np.array([c]), strokes, np.array([[aim[k] for k in keys]]),
                                                     leads=np.array([[lead[k] for k in keys]]), places=places)
             pianist.forget_strikes()
@@ -500,12 +552,18 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
             # performance is not kept, and the strike goes back to its last lead, for good.
             muffled = {k for k in keys if lead[k] and errors[k] is not None and errors[k] < -settings.retime_softest}
             ratio = loudness(pianist, errors, c)
+            unwritten = {(step, key) for step, key, _, _ in env.task.performance.onsets} - written
+            reverted = set()
+            if settings.protect_window:
+                lost = [j for j in on_time_before if errors[j] is None and j not in corrected]
+                reverted = harmful(corrected, lost, unwritten - unwritten_before, settings.protect_window)
             row = {"intensity": c, "performance": iteration, "note_f1": scores["note_f1"],
                    "onset_f1": scores["onset_f1"], "velocity_f1": scores["velocity_f1"],
                    "on_time": len(heard), "within_8": int(np.sum(np.abs(heard) <= 8)) if heard else 0,
                    "off_time": sum(d is not None and d != 0 for d in timing.values()),
                    "retimed": sum(v != 0 for v in lead.values()),  # strikes this performance started off their step
                    "muffled": len(muffled),  # of them, sounded in their step far softer than asked
+                   "sent_back": len(reverted),  # corrections for it that cost their neighbours (`protect_window`)
                    "loudness": ratio, "env_steps": result.env_steps}
             result.history.append(row)
             if on_performance is not None:
@@ -516,8 +574,15 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
                 best = (total, dict(aim), dict(lead), iteration)
             if not muffled and (start is None or plain > start[0]):
                 start = (plain, dict(aim), dict(lead), iteration)
+            for k in reverted:  # corrections that cost their neighbours go back (`protect_window`)
+                (aim[k], lead[k]), gain[k] = corrected[k], gain[k] * settings.revert_gain
+            on_time_before = {k for k in keys if errors[k] is not None}
+            unwritten_before = unwritten
+            before = {k: (aim[k], lead[k]) for k in keys}
             for k in keys:
                 error, off = errors[k], timing[k]
+                if k in reverted:
+                    continue
                 if k in muffled:
                     lead[k] = last_near.get(k, 0)
                     settled.add(k)
@@ -526,7 +591,7 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
                     if abs(error) > settings.tolerance:
                         aim[k] = float(np.clip(aim[k] - gain[k] * error, -settings.limit, settings.limit))
                 elif k in last_on_time and (aim[k], lead[k]) != last_on_time[k]:  # lost by its own correction
-                    (aim[k], lead[k]), gain[k] = last_on_time[k], gain[k] / 2
+                    (aim[k], lead[k]), gain[k] = last_on_time[k], gain[k] * settings.revert_gain
                 elif off is not None:  # a step or two early or late: strike it that much sooner (or later)
                     last_near[k] = lead[k]
                     if retiming and k not in settled:
@@ -534,6 +599,7 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
                 elif k in last_near and lead[k] != last_near[k]:  # silent at its new lead: back, for good
                     lead[k] = last_near[k]
                     settled.add(k)
+            corrected = {k: before[k] for k in keys if (aim[k], lead[k]) != before[k]}
         offsets.append([best[1][k] for k in keys])
         leads.append([best[2][k] for k in keys])
         result.chosen[c] = best[3]

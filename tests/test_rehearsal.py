@@ -167,6 +167,43 @@ def test_settings_refuse_what_cannot_be_rehearsed():
         with pytest.raises(ValueError, match="place_moves must each be non-zero and at most 0.05 m"):
             rehearsal.Settings(place_moves=moves)
     assert rehearsal.Settings(place_moves=()).place_moves == ()
+    with pytest.raises(ValueError, match="protect_window must be at least 0 steps"):
+        rehearsal.Settings(protect_window=-1)
+    for gain in (-0.1, 1.5):
+        with pytest.raises(ValueError, match=r"revert_gain must be in \[0, 1\]"):
+            rehearsal.Settings(revert_gain=gain)
+
+
+def test_a_correction_is_harmful_where_its_neighbours_lose_their_step_or_a_key_beside_it_sounds():
+    corrected = [(1, 10, 40), (2, 12, 42), (6, 10, 20), (3, 30, 50)]
+    lost = [(4, 13, 44)]  # a right-hand stroke 3 steps after the first, 1 after the second
+    assert rehearsal.harmful(corrected, lost, [], window=3) == {(1, 10, 40), (2, 12, 42)}
+    assert rehearsal.harmful(corrected, lost, [], window=2) == {(2, 12, 42)}
+    assert rehearsal.harmful(corrected, [(7, 11, 22)], [], window=3) == {(6, 10, 20)}  # the left hand's own
+    assert rehearsal.harmful(corrected, [(0, 9, 38)], [], window=3) == set()  # lost before any of them
+    assert rehearsal.harmful(corrected, [], [(31, 52)], window=3) == {(3, 30, 50)}  # two keys beside, a step after
+    assert rehearsal.harmful(corrected, [], [(29, 49)], window=3) == {(3, 30, 50)}  # a step before
+    assert rehearsal.harmful(corrected, [], [(31, 50)], window=3) == set()  # its own key a step late: itself
+    assert rehearsal.harmful(corrected, [], [(34, 50), (30, 53)], window=3) == set()  # too late, too far
+
+
+def test_with_a_protect_window_a_correction_that_cost_a_neighbour_goes_back():
+    """Twinkle's labels at c = 1: the performances agree until one in which a correction is
+    judged harmful (measured: 1 at the third performance, 6 performances), and it is sent
+    back, so the next performance differs."""
+    song = songs.load("twinkle")
+    histories = []
+    for window in (0, 3):
+        settings = rehearsal.Settings(iterations=4, intensities=(1.0,), finger_passes=0, loudness_weight=0.0,
+                                      protect_window=window, revert_gain=0.0)
+        histories.append(rehearsal.rehearse(song, settings, fingering="labels").history)
+    plain, protected = histories
+    assert all(row["sent_back"] == 0 for row in plain)
+    first = next(i for i, row in enumerate(protected) if row["sent_back"])
+    assert first < 3
+    same = ("note_f1", "onset_f1", "velocity_f1", "on_time", "within_8")
+    assert [[r[k] for k in same] for r in plain[: first + 1]] == [[r[k] for k in same] for r in protected[: first + 1]]
+    assert [plain[first + 1][k] for k in same] != [protected[first + 1][k] for k in same]
 
 
 @pytest.fixture(scope="module")

@@ -72,6 +72,13 @@ def add_commands(sub) -> None:
     p.add_argument("--retime-softest", type=float, default=None,
                    help="a strike moved in time that sounds this far below g_cmd (MIDI velocity) goes back, and its "
                         "performance is not kept (default 16, rehearsal.Settings; 127: never)")
+    p.add_argument("--protect-window", type=int, default=None,
+                   help="steps: a correction goes back when, in the next performance, a stroke of its hand due up "
+                        "to this many steps after it is lost from its step, or a key beside its own sounds that no "
+                        "note asks for (default 0, rehearsal.Settings: only a stroke's own loss sends it back)")
+    p.add_argument("--revert-gain", type=float, default=None,
+                   help="what a stroke's gain is multiplied by when its correction goes back (default 0.5, "
+                        "rehearsal.Settings; 0: it is corrected no more)")
     p.add_argument("--loudness-weight", type=float, default=None,
                    help="keep at each intensity the performance whose Note F1 + Onset F1 + Velocity F1 less this "
                         "times |ln(mean realised / mean commanded velocity)| is highest (default 2, rehearsal.Settings; "
@@ -140,6 +147,7 @@ def cmd_rehearse(args) -> int:
         given = {"iterations": args.iterations, "tolerance": args.tolerance, "finger_passes": args.finger_passes,
                  "max_lead": args.max_lead, "retime_after": args.retime_after,
                  "retime_softest": args.retime_softest, "loudness_weight": args.loudness_weight,
+                 "protect_window": args.protect_window, "revert_gain": args.revert_gain,
                  "place_moves": tuple(args.place_moves) if args.place_moves is not None else None,
                  "intensities": tuple(args.intensities) if args.intensities else None}
         settings = rehearsal.Settings(**{k: v for k, v in given.items() if v is not None})
@@ -152,7 +160,8 @@ def cmd_rehearse(args) -> int:
                   f"Onset F1 {row['onset_f1']:.3f}  Velocity F1 {row['velocity_f1']:.3f}  "
                   f"on time {row['on_time']}, within 8 of g_cmd {row['within_8']}, a step or two off "
                   f"{row['off_time']}" + (f", {row['retimed']} started off their step ({row['muffled']} of them too soft)"
-                                         if row["retimed"] else ""), flush=True)
+                                         if row["retimed"] else "")
+                  + (f", {row['sent_back']} corrections sent back" if row["sent_back"] else ""), flush=True)
 
     def moved(change):
         if args.quiet:
