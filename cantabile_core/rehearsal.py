@@ -30,8 +30,8 @@ before (`harmful`), goes back too; with `Settings.revert_gain` 0, a stroke sent 
 corrected no more. On nocturne's plan-13 fingers at c = 1, the first correction lost 10 of
 the 82 strikes in their step, 7 to their own correction and 3 to a neighbour's, and the
 later ones sounded keys no note asks for, 22 in the end against 11 uncorrected; with a
-window of 3 steps and gain 0 the performances from the fifth on kept 78-81 strikes in their
-step and Onset F1 0.74-0.76, against 0.66-0.74 (README).
+window of 3 steps and gain 0 the performances from the fifth to the nineteenth kept 78-81
+strikes in their step and Onset F1 0.74-0.76, against 0.66-0.74 (README).
 
 After `Settings.retime_after` performances it starts again from the best so far and also
 corrects when each strike starts. A stroke whose key sounded d steps from its written step
