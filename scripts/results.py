@@ -243,6 +243,13 @@ def _cpu(data) -> str:
     return f" ({data['cpu_model']}, torch's {data['torch_kernels']} kernels)" if data.get("cpu_model") else ""
 
 
+def _name(row) -> str:
+    """A row's method, and where a shipped checkpoint's directory is named otherwise (two
+    rehearsals of one song), its directory."""
+    directory = Path(row.get("checkpoint") or "").name
+    return row["method"] if directory in ("", row["method"]) else f"{row['method']} (`{directory}`)"
+
+
 def render(data) -> str:
     budget = protocols.PROTOCOLS["cpu"]
     lines = [
@@ -269,7 +276,7 @@ def render(data) -> str:
                   "| method | steps trained / budget | seed | trained on | Note F1 | Onset F1 | onsets matched / written | Vel MAE | Vel F1 (tau 8) | Mel-L2 | Loudness corr |",
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
-            lines.append(f"| {r['method']} | {_steps(r)} | {r['seed']} | {r['trained_on']} | {_f(r['note_f1'])} | {_f(r['onset_f1'])} | "
+            lines.append(f"| {_name(r)} | {_steps(r)} | {r['seed']} | {r['trained_on']} | {_f(r['note_f1'])} | {_f(r['onset_f1'])} | "
                          f"{r['matched_onsets']} / {r['score_onsets']} | {_f(r['velocity_mae'], 2)} | {_f(r['velocity_f1'])} | "
                          f"{_f(r['mel_l2'], 1)} | {_f(r['loudness_corr'])} |")
         verdict = velocity_verdict(rows)
@@ -288,11 +295,11 @@ def render(data) -> str:
             for r in rows:
                 rel = r["relative"]
                 cell = lambda k: "n/a" if rel.get(k) is None else f"{100 * rel[k]:+.1f}%"
-                lines.append(f"| {r['method']} | " + " | ".join(cell(k) for k in ("note_f1", "onset_f1", "velocity_mae", "velocity_f1", "mel_l2", "loudness_corr")) + " |")
+                lines.append(f"| {_name(r)} | " + " | ".join(cell(k) for k in ("note_f1", "onset_f1", "velocity_mae", "velocity_f1", "mel_l2", "loudness_corr")) + " |")
         lines += ["", "Velocity F1 at tolerance tau:", "", "| method | " + " | ".join(f"tau {t}" for t in C.TAU_TABLE) + " |",
                   "|---|" + "---|" * len(C.TAU_TABLE)]
         for r in rows:
-            lines.append(f"| {r['method']} | " + " | ".join(_f(r[f'velocity_f1@{t}']) for t in C.TAU_TABLE) + " |")
+            lines.append(f"| {_name(r)} | " + " | ".join(_f(r[f'velocity_f1@{t}']) for t in C.TAU_TABLE) + " |")
         for sweep in block["sweeps"]:
             name = "the kinematic pianist" if sweep["checkpoint"] == "kinematic" else f"`{sweep['checkpoint']}`"
             lines += ["", f"Intensity sweep of {name} (achieved = mean realised / mean written velocity over matched onsets; slope {_f(sweep['slope'])}):", "",
