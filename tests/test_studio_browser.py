@@ -632,13 +632,20 @@ def test_audio_renders_and_plays(page, studio):
     # was seen to start over a second late (0.00 s after 1.5 s, not paused): poll for the
     # advance instead of sampling once.
     probe = "() => { const a = document.getElementById('audio-performance'); return { paused: a.paused, t: a.currentTime, ended: a.ended }; }"
+    # It was also seen (CI, session 37, beside a rehearsal) to pause the player at 0.00 s right
+    # after play() resolved, and to leave it so for 15 s: the media pipeline stalled before its
+    # first frame. A user would press play again, so the test does too, at most three times.
     deadline = time.monotonic() + 15
-    now = page.evaluate(probe)
+    now, replays = page.evaluate(probe), 0
     while not (now["t"] > start + 0.3 or now["ended"]) and time.monotonic() < deadline:
         time.sleep(0.25)
         now = page.evaluate(probe)
+        if now["paused"] and not now["ended"] and now["t"] <= start + 0.3 and replays < 3:
+            replays += 1
+            page.evaluate("document.getElementById('audio-performance').play().catch(() => {})")
     page.evaluate("document.getElementById('audio-performance').pause()")
-    print(f"performance audio {duration:.2f} s, reference {reference:.2f} s; playback {start:.2f} -> {now['t']:.2f} s")
+    print(f"performance audio {duration:.2f} s, reference {reference:.2f} s; playback {start:.2f} -> {now['t']:.2f} s "
+          f"({replays} more presses of play)")
     # Playback must advance. Headless Chromium with no audio device was seen to pause a
     # performance with notes in it after about 2 s (6.75 s file, at 2.06 s, not ended),
     # where a silent one played on, so `paused` alone is not required to stay false.
