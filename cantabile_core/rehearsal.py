@@ -29,7 +29,8 @@ corrected, or by a key sounding beside its own that no note asks for and that di
 before (`harmful`), goes back too; with `Settings.revert_gain` 0, a stroke sent back is
 corrected no more. On nocturne's plan-13 fingers at c = 1, the first correction lost 10 of
 the 82 strikes in their step, 7 to their own correction and 3 to a neighbour's, and the
-later ones sounded keys no note asks for, 22 in the end against 11 uncorrected; with a
+later ones sounded more onsets that match no note in their step (22 against 11 uncorrected
+in one trial's kept performance, most a key beside a louder strike or one a step late); with a
 window of 3 steps and gain 0 the performances from the fifth to the nineteenth kept 78-81
 strikes in their step and Onset F1 0.74-0.76, against 0.66-0.74 (README).
 
