@@ -95,7 +95,7 @@ import platform
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Collection, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -164,8 +164,9 @@ class Settings:
     # of its own sounds from a step before it to this many after that no note asks for and
     # that did not sound so before, the correction goes back (0: only a stroke's own loss
     # sends it back). On nocturne's plan-13 fingers the first correction of the velocities
-    # cost 10 of the 82 strikes in their step, and the corrections after it sounded 11 keys
-    # more that no note asks for, a louder strike catching the keys beside its own (session 37).
+    # cost 10 of the 82 strikes in their step, and the corrections after it sounded more
+    # onsets that match no note in their step (22 against 11 uncorrected in one trial's kept
+    # performance), most a louder strike catching a key beside its own (session 37).
     protect_window: int = 0
     # What a stroke's gain is multiplied by each time its correction goes back (its own
     # stroke lost from its step, or `protect_window`); 0: it is corrected no more.
@@ -252,7 +253,7 @@ def loudness(pianist: kinematic.KinematicPianist, errors: Dict[tuple, Optional[f
     return sum(v for _, v in heard) / sum(g for g, _ in heard) if heard else None
 
 
-def harmful(corrected: Sequence[tuple], lost: Sequence[tuple], unwritten: Sequence[Tuple[int, int]],
+def harmful(corrected: Collection[tuple], lost: Collection[tuple], unwritten: Collection[Tuple[int, int]],
             window: int) -> set:
     """The corrections (strokes (finger, onset, key) corrected for the last performance)
     that it judges harmful (`Settings.protect_window`): those of the hand of a stroke `lost`
