@@ -248,7 +248,11 @@ def test_a_killed_or_stopped_job_shows_as_failed_and_survives_a_restart(tmp_path
     second = jobs.submit("twinkle", "e2e", 1000, song_arg="twinkle")
     assert jobs.get(first["id"])["status"] == "running" and jobs.get(second["id"])["status"] == "queued"
     pid = jobs.get(first["id"])["pid"]
-    time.sleep(8)  # let the trainer start and write to its log
+    log = tmp_path / "jobs" / first["id"] / "train.log"
+    deadline = time.time() + 120  # let the trainer start and write to its log (seconds under load, not a fixed 8)
+    while not (log.exists() and log.read_text().strip()) and time.time() < deadline:
+        time.sleep(0.2)
+    assert log.read_text().strip(), "the trainer wrote nothing to its log in 120 s"
     os.killpg(pid, signal.SIGKILL)
     deadline = time.time() + 30
     while jobs.get(first["id"])["status"] == "running" and time.time() < deadline:

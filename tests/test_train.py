@@ -197,6 +197,49 @@ def test_sigterm_stops_cleanly_and_the_run_resumes_where_it_stopped(tmp_path):
     assert checkpoints.load_checkpoint(out).config["steps"] == 400
 
 
+@pytest.mark.slow
+def test_a_simulation_worker_outlives_a_sigterm_and_the_learner_stops_it(tmp_path):
+    """A SIGTERM to the trainer's process group (the studio's stop) reaches the simulation
+    worker too. The worker leaves it to the learner: killed by it, the worker could die
+    holding the actor weights' lock or a shared counter's, and the learner would wait on it
+    for ever. So a SIGTERM sent to the worker alone leaves it running, and the run finishes."""
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "cantabile_core.cli", "train", "--song", "twinkle", "--method", "e2e", "--steps", "300",
+           "--warmup", "60", "--checkpoint-every", "100000", "--save-every-minutes", "0", "--eval-every", "100000",
+           "--no-progress", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    def simulation_workers():
+        found = []
+        for pid in filter(str.isdigit, os.listdir("/proc")):
+            try:
+                stat = open(f"/proc/{pid}/stat").read()
+                cmdline = open(f"/proc/{pid}/cmdline").read()
+            except OSError:  # a process that ended meanwhile
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == proc.pid and "multiprocessing.spawn" in cmdline:
+                found.append(int(pid))
+        return found
+
+    deadline = time.time() + 240
+    while not simulation_workers() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    workers = simulation_workers()
+    if not workers:
+        proc.kill()
+        pytest.fail("the run started no simulation worker in time")
+    os.kill(workers[0], signal.SIGTERM)
+    time.sleep(2)
+    try:
+        state = open(f"/proc/{workers[0]}/stat").read().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        state = "gone"
+    assert state not in ("Z", "X", "gone"), f"the worker died of the SIGTERM (state {state})"
+    log, _ = proc.communicate(timeout=400)
+    assert proc.returncode == 0, log
+    assert checkpoints.load_checkpoint(out).config["steps"] == 300
+
+
 def test_bad_save_interval_is_refused(tmp_path):
     with pytest.raises(train.TrainError, match="save-every-minutes"):
         tiny_config(tmp_path, save_every_s=-60)

@@ -39,7 +39,7 @@ from cantabile_core.rl.config import TrainConfig, TrainError
 from cantabile_core.rl.replay import ReplayBuffer
 from cantabile_core.rl.sac import Batch, SACLearner
 from cantabile_core.rl.speed import LearnerOptions
-from cantabile_core.rl.workers import Prefetcher, Simulator, worker_main
+from cantabile_core.rl.workers import STOP_SIGNALS, Prefetcher, Simulator, worker_main
 
 LEAD_STEPS = 16  # how far simulation may run ahead of the learner
 
@@ -423,8 +423,14 @@ class Trainer:
             )
             for w in range(cfg.workers)
         ]
-        for p in procs:
-            p.start()
+        # Blocked while they start (the mask is inherited): a stop signal then waits for the
+        # learner's handler rather than killing a worker before it can ignore it.
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        try:
+            for p in procs:
+                p.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
         updates_since_sync = 0
         try:
             while self._running():

@@ -114,10 +114,20 @@ class Simulator:
         return transition
 
 
+# The signals that stop a run: the learner's alone to act on (`worker_main`).
+STOP_SIGNALS = frozenset({signal.SIGINT, signal.SIGTERM})
+
+
 def worker_main(config, worker, base_state, episode, shared, version, lock, allowed, produced, out_queue, stop,
                 base_config=None):
     """Simulation process: step while credit lasts, pick up new actor weights, ship transitions."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the learner stops us
+    # Ctrl-C and a SIGTERM to the group (the studio's stop, `kill -TERM -PGID`) are the learner's
+    # to handle: it saves and then stops us. Killed by one, we could die holding the weights'
+    # lock or a shared counter's, and the learner would wait on it for ever. The learner starts
+    # us with both blocked (`STOP_SIGNALS`), so none is lost to, or kills, our start-up.
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     try:
         sim = Simulator(config, worker, base_state, episode, base_config)
         seen_version = -1
