@@ -108,8 +108,7 @@ class HandSpan:
         return best
 
 
-def table(hand: int, depth: float, starts: int, pairs: Sequence[Tuple[int, int]] = PAIRS) -> List[Dict[str, object]]:
-    span = HandSpan(hand)
+def table(span: HandSpan, depth: float, starts: int, pairs: Sequence[Tuple[int, int]] = PAIRS) -> List[Dict[str, object]]:
     rows = []
     for a, b in pairs:
         colours = [(False, False), (False, True)] if a == 0 else [(False, False), (True, False), (False, True), (True, True)]
@@ -135,14 +134,15 @@ def main(argv=None) -> int:
         parser.error(f"--depth must be in (0, 0.03] m (a key travels 8-10 mm); got {args.depth}")
     if args.starts < 1:
         parser.error(f"--starts must be at least 1; got {args.starts}")
-    rows = table(1 if args.hand == "left" else 0, args.depth, args.starts)
+    span = HandSpan(1 if args.hand == "left" else 0)
+    rows = table(span, args.depth, args.starts)
     print(f"{args.hand} hand, both tips {1000 * args.depth:.0f} mm below their keys' tops, the other three above the keys:")
     print(f"{'fingers':15s} {'keys':12s} {'rest span cm':>12s} {'widest cm':>10s}")
     for row in rows:
         widest = "none" if row["widest"] is None else f"{100 * row['widest']:.1f}"
         print(f"{row['fingers']:15s} {row['keys']:12s} {100 * row['rest']:12.1f} {widest:>10s}")
     if args.keys:
-        pianist = HandSpan(0).pianist
+        pianist = span.pianist
         for i, a in enumerate(args.keys):
             for b in args.keys[i + 1:]:
                 colours = "-".join("black" if pianist.key_is_black[k] else "white" for k in (a, b))
