@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -213,8 +214,8 @@ def test_a_simulation_worker_outlives_a_sigterm_and_the_learner_stops_it(tmp_pat
         found = []
         for pid in filter(str.isdigit, os.listdir("/proc")):
             try:
-                stat = open(f"/proc/{pid}/stat").read()
-                cmdline = open(f"/proc/{pid}/cmdline").read()
+                stat = Path(f"/proc/{pid}/stat").read_text()
+                cmdline = Path(f"/proc/{pid}/cmdline").read_text()
             except OSError:  # a process that ended meanwhile
                 continue
             if int(stat.rsplit(")", 1)[1].split()[1]) == proc.pid and "multiprocessing.spawn" in cmdline:
@@ -231,7 +232,7 @@ def test_a_simulation_worker_outlives_a_sigterm_and_the_learner_stops_it(tmp_pat
     os.kill(workers[0], signal.SIGTERM)
     time.sleep(2)
     try:
-        state = open(f"/proc/{workers[0]}/stat").read().rsplit(")", 1)[1].split()[0]
+        state = Path(f"/proc/{workers[0]}/stat").read_text().rsplit(")", 1)[1].split()[0]
     except OSError:
         state = "gone"
     assert state not in ("Z", "X", "gone"), f"the worker died of the SIGTERM (state {state})"
