@@ -63,14 +63,21 @@ class HandSpan:
         self.free = np.array([i for i in range(self.ik.n) if i != self.ik.forearm_tx])
         self.white_top = float(self.pianist.key_tops[~self.pianist.key_is_black].max())
         self.black_top = float(self.pianist.keys_top)
+        self._last: Tuple[bytes, np.ndarray] = (b"", np.zeros((5, 3)))  # (free coordinates, their sites)
 
     def tips(self, free: np.ndarray) -> np.ndarray:
-        """(5, 3) fingertip sites with the free coordinates at `free`, the slide at rest."""
+        """(5, 3) fingertip sites with the free coordinates at `free`, the slide at rest;
+        SLSQP asks the objective and each constraint at the same point, so the last
+        point's sites are kept rather than computed a dozen times."""
+        key = np.asarray(free, dtype=np.float64).tobytes()
+        if key == self._last[0]:
+            return self._last[1]
         q = self.posture.copy()
         q[self.free] = free
         self.ik.set(self.data.qpos, q)
         mujoco.mj_kinematics(self.pianist.model, self.data)
-        return self.data.site_xpos[self.ik.site_ids].copy()
+        self._last = (key, self.data.site_xpos[self.ik.site_ids].copy())
+        return self._last[1]
 
     def rest_span(self, a: int, b: int) -> float:
         """m across the keys between the two fingers' places on the hand (their press offsets)."""
@@ -81,7 +88,8 @@ class HandSpan:
                seed: int = 0) -> Optional[Tuple[float, np.ndarray]]:
         """The widest span (m) with fingers a and b on keys of those colours, and its tips;
         None where no start found a pose that meets the constraints."""
-        direction = np.sign(self.tips(self.posture[self.free])[b, 1] - self.tips(self.posture[self.free])[a, 1])
+        rest = self.tips(self.posture[self.free])
+        direction = np.sign(rest[b, 1] - rest[a, 1])
         constraints = []
         for finger, black in zip((a, b), blacks):
             top = self.black_top if black else self.white_top
@@ -99,7 +107,7 @@ class HandSpan:
         for start in range(starts):
             x0 = self.posture[self.free] + (0.0 if start == 0 else rng.normal(0.0, 0.2, len(self.free)))
             x0 = np.clip(x0, self.ik.low[self.free], self.ik.high[self.free])
-            result = scipy.optimize.minimize(lambda x: -direction * (self.tips(x)[b, 1] - self.tips(x)[a, 1]), x0,
+            result = scipy.optimize.minimize(lambda x: -direction * np.subtract(*self.tips(x)[[b, a], 1]), x0,
                                              method="SLSQP", bounds=bounds, constraints=constraints,
                                              options={"maxiter": 300})
             feasible = min(c["fun"](result.x) for c in constraints) > -1e-4
