@@ -344,7 +344,7 @@ class Trainer:
         def request_stop(signum, _frame):
             self._stop_signal = signal.Signals(signum).name
 
-        return {sig: signal.signal(sig, request_stop) for sig in (signal.SIGTERM, signal.SIGINT)}
+        return {sig: signal.signal(sig, request_stop) for sig in STOP_SIGNALS}
 
     def run(self) -> Path:
         cfg = self.config
