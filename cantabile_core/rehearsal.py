@@ -171,6 +171,14 @@ class Settings:
     # What a stroke's gain is multiplied by each time its correction goes back (its own
     # stroke lost from its step, or `protect_window`); 0: it is corrected no more.
     revert_gain: float = 0.5
+    # Rehearsing again from an earlier rehearsal on the same plan (`rehearse(fingers_from=...)`):
+    # the search for fingers plays each candidate with the strikes it corrected, and the
+    # velocities start from its corrections (`_carried`), rather than both from none. The
+    # search scores a fingering as it will be played: uncorrected, a fingering that sounds
+    # more may sound less once its strikes are corrected. On nocturne's plan-11 fingers at
+    # c = 1, two passes from the shipped rehearsal's corrections went 1.469 -> 1.521 Note F1 +
+    # Onset F1, where two passes uncorrected had found 3 changes (README).
+    carry_corrections: bool = False
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -309,6 +317,26 @@ def _uncorrected(intensity: float, strokes: np.ndarray, places: Optional[np.ndar
     return kinematic.Rehearsal(np.array([intensity]), strokes, np.zeros((1, len(strokes))), places=places)
 
 
+def _carried(corrections: Optional[kinematic.Rehearsal], intensity: float, strokes: np.ndarray,
+             places: Optional[np.ndarray] = None) -> kinematic.Rehearsal:
+    """A rehearsal that fingers `strokes` (finger, onset, key), moves the hand places in
+    `places`, and corrects each note as `corrections` (an earlier rehearsal on the same
+    plan) corrected it at `intensity`: its aim interpolated, its lead the nearest rehearsed
+    intensity's. Corrections go by note (onset, key), so a note moved to another finger
+    keeps its own, and a note the earlier rehearsal did not play starts uncorrected.
+    `corrections` None: none (`_uncorrected`)."""
+    if corrections is None:
+        return _uncorrected(intensity, strokes, places)
+    by_note = {(int(o), int(k)): j for j, (_, o, k) in enumerate(corrections.strokes)}
+    nearest = int(np.argmin(np.abs(corrections.intensities - intensity)))
+    found = [by_note.get((int(o), int(k))) for _, o, k in strokes]
+    offsets = [0.0 if j is None else float(np.interp(intensity, corrections.intensities, corrections.offsets[:, j]))
+               for j in found]
+    leads = None if corrections.leads is None else np.array(
+        [[0 if j is None else int(corrections.leads[nearest, j]) for j in found]], dtype=np.int64)
+    return kinematic.Rehearsal(np.array([intensity]), strokes, np.array([offsets]), leads=leads, places=places)
+
+
 def _places(moved: Dict[Tuple[int, int], float]) -> Optional[np.ndarray]:
     """{(hand, onset): metres} as `kinematic.Rehearsal.places` rows (None: none moved)."""
     rows = [(h, o, d) for (h, o), d in sorted(moved.items()) if d != 0]
@@ -344,11 +372,13 @@ def candidate_fingers(pianist: kinematic.KinematicPianist, onset: int, key: int,
 def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan, fingering: str,
                    passes: int = 1, on_change: Optional[Callable[[dict], None]] = None,
                    reach: float = SEARCH_REACH, place_moves: Sequence[float] = (),
-                   places: Optional[np.ndarray] = None) -> Tuple[np.ndarray, Optional[np.ndarray], dict, int]:
+                   places: Optional[np.ndarray] = None, corrections: Optional[kinematic.Rehearsal] = None
+                   ) -> Tuple[np.ndarray, Optional[np.ndarray], dict, int]:
     """Searches, by playing the song in `env`, for fingers and hand places that sound more
     of it than the fingering gives: `strokes` (n, 3: finger, onset, key) played at the env's
-    intensity, uncorrected, the hands where the plan puts them (or `places` moves them). Each
-    pass takes the written notes that did not sound in their written step, longest first:
+    intensity, uncorrected (or with the strikes an earlier rehearsal on this plan corrected,
+    `corrections`, note by note: `_carried`), the hands where the plan puts them (or `places`
+    moves them). Each pass takes the written notes that did not sound in their written step, longest first:
     those the fingering plays, and those it left out. It plays the song once with each
     finger that might sound the note instead: every other finger of its hand, and each
     finger of either hand whose place lies within `reach` across the keys of the note's key
@@ -378,7 +408,7 @@ def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan,
     def play(table, moved):
         nonlocal steps
         pianist = kinematic.KinematicPianist(env, plan=plan, fingering=fingering,
-                                             rehearsal=_uncorrected(intensity, table, _places(moved)))
+                                             rehearsal=_carried(corrections, intensity, table, _places(moved)))
         played = rollout.rollout(env, pianist, seed=0)
         steps += played.steps
         scores = played.metrics(with_audio=False)
@@ -469,6 +499,23 @@ def fingers_of(directory: Path, song, plan: Optional[kinematic.Plan] = None, any
     return checkpoints.rehearsed_fingering(config), strokes, places, {**(fingers or {}), "from": source}
 
 
+def corrections_of(directory: Path, plan: kinematic.Plan) -> kinematic.Rehearsal:
+    """The corrections (aims and leads) of the rehearsal checkpoint in `directory`, to
+    carry into a rehearsal on `plan` (`Settings.carry_corrections`): a ValueError unless it
+    was rehearsed on that plan and calibration, since a correction is what a strike needed
+    on the plan it was heard on."""
+    ckpt = checkpoints.load_checkpoint(Path(directory))
+    base = ckpt.config["rehearsal"]["base"]
+    if base.get("kinematic") != kinematic.fingerprint(plan):
+        raise ValueError(f"cannot carry the corrections of {directory}: it rehearsed on plan {base.get('plan')} "
+                         f"(or another calibration), not plan {plan.version}, and a correction is what a strike "
+                         "needed on its own plan")
+    tensors = ckpt.tensors
+    optional = {field: tensors[name].numpy() for field, name in
+                (("leads", checkpoints.REHEARSAL_LEADS), ("places", checkpoints.REHEARSAL_PLACES)) if name in tensors}
+    return kinematic.Rehearsal(*(tensors[name].numpy() for name in checkpoints.REHEARSAL_TENSORS), **optional)
+
+
 def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", plan: Optional[kinematic.Plan] = None,
              on_performance: Optional[Callable[[dict], None]] = None,
              on_fingers: Optional[Callable[[dict], None]] = None, fingers_from: Optional[Path] = None) -> Result:
@@ -478,16 +525,23 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
     settings ask for no pass), or with the fingers of the earlier rehearsal in
     `fingers_from` (`fingers_of`: no choice of fingering; with no pass, no search and a
     rehearsal on the same plan; else the search starts from its fingers and places, which
-    may have been found on another plan); `on_performance(row)` sees each performance's
-    scores as it is played, `on_fingers(change)` each change of finger the search keeps."""
+    may have been found on another plan; with `Settings.carry_corrections`, the search and
+    the velocities also start from its corrections, which must be this plan's);
+    `on_performance(row)` sees each performance's scores as it is played, `on_fingers(change)`
+    each change of finger the search keeps."""
     plan = plan or kinematic.PLAN
     result = Result(rehearsal=None, plan=plan, settings=settings)
     places = None  # the hand places the search moved (`kinematic.Rehearsal.places`)
+    corrections = None  # the earlier rehearsal's, on this plan: where the search and the velocities start
     if fingers_from is not None:  # its steps count what finding those fingers took
         result.fingering, strokes, places, result.fingers = fingers_of(fingers_from, song, plan,
                                                                        any_plan=settings.finger_passes > 0)
+        if settings.carry_corrections:
+            corrections = corrections_of(fingers_from, plan)
         result.fingerings = {result.fingering: None}
         result.env_steps = result.fingers["from"]["env_steps"]
+    elif settings.carry_corrections:
+        raise ValueError("carry_corrections carries an earlier rehearsal's corrections: give fingers_from")
     else:
         result.fingerings, result.env_steps = choose_fingering(song, settings, plan, fingering)
         result.fingering = max(result.fingerings, key=lambda f: result.fingerings[f] or 0.0)
@@ -512,19 +566,21 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
         nearest = min(settings.intensities, key=lambda c: abs(c - 1.0))
         strokes, places, search, steps = search_fingers(envs[nearest], strokes, plan, result.fingering,
                                                         settings.finger_passes, on_fingers,
-                                                        place_moves=settings.place_moves, places=places)
+                                                        place_moves=settings.place_moves, places=places,
+                                                        corrections=corrections)
         # searched from an earlier rehearsal's fingers: where they came from, and what finding them took
         result.fingers = search if fingers_from is None else {**search, "from": result.fingers["from"]}
         result.env_steps += steps
     offsets, leads = [], []
-    retimes = settings.max_lead > 0 and settings.iterations > settings.retime_after
+    retimes = (settings.max_lead > 0 and settings.iterations > settings.retime_after) or (
+        corrections is not None and corrections.leads is not None)
     for c in settings.intensities:
         env = envs[c]
-        pianist = kinematic.KinematicPianist(env, plan=plan, fingering=result.fingering,
-                                             rehearsal=_uncorrected(c, strokes, places))
+        first_row = _carried(corrections, c, strokes, places)  # uncorrected, or as the earlier rehearsal left them
+        pianist = kinematic.KinematicPianist(env, plan=plan, fingering=result.fingering, rehearsal=first_row)
         keys = [tuple(int(x) for x in row) for row in strokes]
-        aim = {k: 0.0 for k in keys}
-        lead = {k: 0 for k in keys}
+        aim = {k: float(a) for k, a in zip(keys, first_row.offsets[0])}
+        lead = {k: 0 for k in keys} if first_row.leads is None else {k: int(d) for k, d in zip(keys, first_row.leads[0])}
         gain = {k: settings.gain for k in keys}
         last_on_time: Dict[tuple, Tuple[float, int]] = {}  # the (aim, lead) it last sounded in its step at
         last_near: Dict[tuple, int] = {}  # the lead it last sounded at within the timing window

@@ -36,6 +36,21 @@ def test_corrections_interpolate_between_rehearsed_intensities_and_hold_beyond()
         kinematic.Rehearsal(np.array([1.0, 0.5]), np.array([[1, 10, 40]]), np.zeros((2, 1)))
 
 
+def test_a_rehearsal_carried_into_another_corrects_each_note_as_it_did():
+    """By note (onset, key): a note moved to another finger keeps its correction, a note
+    the earlier rehearsal did not play starts uncorrected; aims interpolated, leads the
+    nearest rehearsed intensity's."""
+    earlier = kinematic.Rehearsal(np.array([0.5, 1.5]), np.array([[1, 10, 40], [6, 12, 30]]),
+                                  np.array([[-10.0, 4.0], [10.0, 8.0]]), leads=np.array([[1, 0], [2, -1]]),
+                                  places=np.array([[1, 12, 0.01]]))
+    strokes = np.array([[2, 10, 40], [6, 12, 30], [7, 20, 33]])  # the first note on another finger, a note added
+    carried = rehearsal._carried(earlier, 1.25, strokes, earlier.places)
+    assert carried.offsets.tolist() == [[5.0, 7.0, 0.0]] and carried.leads.tolist() == [[2, -1, 0]]
+    assert carried.place(1, 12) == 0.01 and np.array_equal(carried.strokes, strokes)
+    plain = rehearsal._carried(None, 1.25, strokes)
+    assert not plain.offsets.any() and plain.leads is None
+
+
 def test_a_rehearsal_plays_a_note_the_fingering_left_out_on_the_finger_it_found():
     env = CantabileEnv(songs.load("twinkle"), TaskConfig(intensity=1.0), seed=0)
     targets = env.task.targets
@@ -516,6 +531,37 @@ def test_a_search_from_another_plans_rehearsal_starts_from_its_fingers_on_this_p
     out = tmp_path / "refused"
     assert cli_main(["rehearse", "--song", "twinkle", "--plan", "11", "--fingers-from", str(directory),
                      "--out", str(out)]) == 2
+    assert "not plan 11" in capsys.readouterr().err and not out.exists()
+
+
+def test_a_rehearsal_that_carries_an_earlier_ones_corrections_starts_from_the_performance_it_kept(
+        rehearsed, capsys, tmp_path):
+    song, result, directory = rehearsed
+    kept = result.history[result.chosen[1.0]]
+    assert kept["velocity_f1"] != result.history[0]["velocity_f1"]  # the fixture's correction changed something
+    settings = rehearsal.Settings(iterations=1, intensities=(1.0,), finger_passes=0, carry_corrections=True)
+    again = rehearsal.rehearse(song, settings, fingers_from=directory)
+    (first,) = again.history  # plays the fixture's kept performance again, not its uncorrected one
+    assert [first[k] for k in ("note_f1", "onset_f1", "velocity_f1")] == [kept[k] for k in ("note_f1", "onset_f1", "velocity_f1")]
+    assert np.array_equal(again.rehearsal.offsets, result.rehearsal.offsets)
+    assert checkpoints.read_config(rehearsal.save(tmp_path / "carried", song, again))["rehearsal"]["settings"]["carry_corrections"]
+    # The search for fingers scores a fingering as it is played: with those corrections.
+    env = CantabileEnv(song, TaskConfig(intensity=1.0), seed=0)
+    earlier = rehearsal.corrections_of(directory, kinematic.PLAN)
+    *_, search, _ = rehearsal.search_fingers(env, earlier.strokes, kinematic.PLAN, result.fingering, passes=0,
+                                             corrections=earlier)
+    assert search["score_before"] == pytest.approx(kept["note_f1"] + kept["onset_f1"], abs=1e-4)
+    # Refused: nothing to carry, or another plan's corrections (a search from its fingers may start on plan 11)
+    with pytest.raises(ValueError, match="give fingers_from"):
+        rehearsal.rehearse(song, settings)
+    with pytest.raises(ValueError, match="cannot carry the corrections .* not plan 11"):
+        rehearsal.rehearse(song, dataclasses.replace(settings, finger_passes=1), plan=kinematic.PLANS[11],
+                           fingers_from=directory)
+    out = tmp_path / "refused"
+    assert cli_main(["rehearse", "--song", "twinkle", "--carry-corrections", "--out", str(out)]) == 2
+    assert "give --fingers-from with it" in capsys.readouterr().err
+    assert cli_main(["rehearse", "--song", "twinkle", "--plan", "11", "--fingers-from", str(directory), "--finger-passes",
+                     "1", "--carry-corrections", "--out", str(out)]) == 2
     assert "not plan 11" in capsys.readouterr().err and not out.exists()
 
 

@@ -63,6 +63,10 @@ def add_commands(sub) -> None:
                    help="rehearse with the fingers an earlier rehearsal of this song on this plan found (its "
                         "checkpoint directory): no choice of fingering and no search, only the strikes; with "
                         "--finger-passes, the search starts from its fingers, which may be another plan's")
+    p.add_argument("--carry-corrections", action="store_true",
+                   help="with --fingers-from a rehearsal on this plan: the search for fingers plays with the "
+                        "strikes it corrected, and the velocities start from its corrections, rather than "
+                        "both from none (rehearsal.Settings.carry_corrections)")
     p.add_argument("--retime-after", type=int, default=None,
                    help="performances per intensity that correct the velocities alone; the rest also move the "
                         "strikes heard a step or two early or late (default 15, rehearsal.Settings)")
@@ -148,6 +152,7 @@ def cmd_rehearse(args) -> int:
                  "max_lead": args.max_lead, "retime_after": args.retime_after,
                  "retime_softest": args.retime_softest, "loudness_weight": args.loudness_weight,
                  "protect_window": args.protect_window, "revert_gain": args.revert_gain,
+                 "carry_corrections": args.carry_corrections or None,
                  "place_moves": tuple(args.place_moves) if args.place_moves is not None else None,
                  "intensities": tuple(args.intensities) if args.intensities else None}
         settings = rehearsal.Settings(**{k: v for k, v in given.items() if v is not None})
@@ -179,11 +184,15 @@ def cmd_rehearse(args) -> int:
     if args.fingers_from is not None and (args.fingering != "auto" or (args.place_moves is not None and not args.finger_passes)):
         raise UsageError("--fingers-from takes the earlier rehearsal's fingering, fingers and hand places: give "
                          "no --fingering with it, and --place-moves only with --finger-passes (a search from them)")
+    if args.carry_corrections and args.fingers_from is None:
+        raise UsageError("--carry-corrections carries an earlier rehearsal's corrections: give --fingers-from with it")
     if args.fingers_from is not None:
         if not args.finger_passes:  # no search: the earlier rehearsal's fingers as they are
             settings = dataclasses.replace(settings, finger_passes=0)
         try:  # refused before any performance
             rehearsal.fingers_of(args.fingers_from, song, plan, any_plan=settings.finger_passes > 0)
+            if settings.carry_corrections:
+                rehearsal.corrections_of(args.fingers_from, plan or kinematic.PLAN)
         except ValueError as error:
             raise UsageError(str(error)) from None
     result = rehearsal.rehearse(song, settings, fingering=args.fingering, plan=plan, on_performance=show,
