@@ -96,7 +96,10 @@ def rehearsed_fingering(config: dict) -> str:
 
 
 def _search_changes(config: dict) -> list:
-    return list(((config.get("rehearsal") or {}).get("fingers") or {}).get("changed", ()))
+    """Every change a rehearsal's searches kept, in order: those of the searches it started
+    from (`earlier`, a rehearsal again from another's fingers) and its own."""
+    fingers = (config.get("rehearsal") or {}).get("fingers") or {}
+    return list(fingers.get("earlier", ())) + list(fingers.get("changed", ()))
 
 
 def fingers_moved(config: dict) -> int:

@@ -568,8 +568,11 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
                                                         settings.finger_passes, on_fingers,
                                                         place_moves=settings.place_moves, places=places,
                                                         corrections=corrections)
-        # searched from an earlier rehearsal's fingers: where they came from, and what finding them took
-        result.fingers = search if fingers_from is None else {**search, "from": result.fingers["from"]}
+        # searched from an earlier rehearsal's fingers: where they came from, what finding them
+        # took, and the changes its searches kept (before this search's own)
+        result.fingers = search if fingers_from is None else {
+            **search, "from": result.fingers["from"],
+            "earlier": list(result.fingers.get("earlier", ())) + list(result.fingers.get("changed", ()))}
         result.env_steps += steps
     offsets, leads = [], []
     retimes = (settings.max_lead > 0 and settings.iterations > settings.retime_after) or (

@@ -640,3 +640,9 @@ def test_a_chord_whose_place_the_search_moved_back_is_not_counted_as_moved():
                {"onset": 10, "key": 41, "hand": 1, "place": 0.0}, {"onset": 30, "key": 45, "from": 6, "to": 7}]
     config = {"rehearsal": {"fingers": {"changed": changed}}}
     assert checkpoints.places_moved(config) == 1 and checkpoints.fingers_moved(config) == 1
+    # a rehearsal searched again from it counts its changes first: the chord at step 20 moved
+    # back, a note left out given a finger
+    again = {"rehearsal": {"fingers": {"earlier": changed, "changed": [
+        {"onset": 20, "key": 50, "hand": 0, "place": 0.0}, {"onset": 40, "key": 47, "from": None, "to": 8}]}}}
+    assert checkpoints.places_moved(again) == 0 and checkpoints.fingers_moved(again) == 1
+    assert checkpoints.notes_added(again) == 1

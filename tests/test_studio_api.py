@@ -69,9 +69,10 @@ def test_state_and_roll(client, studio):
     assert state["policy"] == "shipped:kinematic_rehearsed" and state["has_policy"]
     offered = {p["id"]: p["label"] for p in studio.library.as_dicts("twinkle")}
     assert "kinematic" in offered and "3 notes moved to other fingers" in offered["shipped:kinematic_rehearsed"]
-    # nocturne's rehearsal (plan 11) moved its hands' places for 15 chords (its config's `rehearsal.fingers`)
+    # nocturne's rehearsal (plan 11) moved its hands' places for 20 chords over its three searches
+    # (its config's `rehearsal.fingers`, the earlier searches' changes included)
     nocturne = {p["id"]: p["label"] for p in studio.library.as_dicts("nocturne")}["shipped:kinematic_rehearsed"]
-    assert "refingered for its hands" in nocturne and "15 hand places moved" in nocturne
+    assert "refingered for its hands" in nocturne and "20 hand places moved" in nocturne
     roll = client.get("/api/roll").json()
     assert len(roll["notes"]) == 34 and all(n["target"] == n["written"] for n in roll["notes"])
 
