@@ -138,6 +138,14 @@ def rehearsed_pianist(env, config: dict, tensors: Dict[str, torch.Tensor]):
     return _rehearsed(env, config["rehearsal"]["base"], rehearsed_fingering(config), tensors)
 
 
+def rehearsal_from_tensors(tensors: Dict[str, torch.Tensor]) -> "kinematic.Rehearsal":
+    """The corrections a rehearsal checkpoint's `tensors` hold (`REHEARSAL_TENSORS`, and
+    its leads and places where it has them); a ValueError if they do not fit together."""
+    optional = {field: tensors[name].numpy() for field, name in (("leads", REHEARSAL_LEADS), ("places", REHEARSAL_PLACES))
+                if name in tensors}
+    return kinematic.Rehearsal(*(tensors[name].numpy() for name in REHEARSAL_TENSORS), **optional)
+
+
 def _rehearsed(env, base: dict, fingering: str, tensors: Dict[str, torch.Tensor]):
     """The kinematic pianist on the plan `base` records, fingered `fingering`, with the
     rehearsal's corrections in `tensors` (`REHEARSAL_TENSORS`)."""
@@ -147,9 +155,7 @@ def _rehearsed(env, base: dict, fingering: str, tensors: Dict[str, torch.Tensor]
     plan = kinematic_plan(base, "rehearse the song again (cantabile rehearse)")
     env.reset()
     try:
-        optional = {field: tensors[name].numpy() for field, name in (("leads", REHEARSAL_LEADS), ("places", REHEARSAL_PLACES))
-                    if name in tensors}
-        rehearsal = kinematic.Rehearsal(*(tensors[name].numpy() for name in REHEARSAL_TENSORS), **optional)
+        rehearsal = rehearsal_from_tensors(tensors)
         return kinematic.KinematicPianist(env, plan=plan, rehearsal=rehearsal, fingering=fingering)
     except ValueError as error:
         raise CheckpointError(f"this rehearsal cannot play {env.song.name!r}: {error}; rehearse it again "

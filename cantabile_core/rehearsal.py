@@ -176,8 +176,8 @@ class Settings:
     # velocities start from its corrections (`_carried`), rather than both from none. The
     # search scores a fingering as it will be played: uncorrected, a fingering that sounds
     # more may sound less once its strikes are corrected. On nocturne's plan-11 fingers at
-    # c = 1, two passes from the shipped rehearsal's corrections went 1.469 -> 1.521 Note F1 +
-    # Onset F1, where two passes uncorrected had found 3 changes (README).
+    # c = 1, two uncorrected passes from session 33's rehearsal found 3 changes (1.508 -> 1.518);
+    # two more from that rehearsal's corrections went 1.469 -> 1.521 Note F1 + Onset F1 (README).
     carry_corrections: bool = False
 
     def __post_init__(self):
@@ -378,8 +378,8 @@ def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan,
     of it than the fingering gives: `strokes` (n, 3: finger, onset, key) played at the env's
     intensity, uncorrected (or with the strikes an earlier rehearsal on this plan corrected,
     `corrections`, note by note: `_carried`), the hands where the plan puts them (or `places`
-    moves them). Each pass takes the written notes that did not sound in their written step, longest first:
-    those the fingering plays, and those it left out. It plays the song once with each
+    moves them). Each pass takes the written notes that did not sound in their written step,
+    longest first: those the fingering plays, and those it left out. It plays the song once with each
     finger that might sound the note instead: every other finger of its hand, and each
     finger of either hand whose place lies within `reach` across the keys of the note's key
     at its onset, never a thumb on a black key (this hand's thumb cannot press one) and
@@ -510,10 +510,7 @@ def corrections_of(directory: Path, plan: kinematic.Plan) -> kinematic.Rehearsal
         raise ValueError(f"cannot carry the corrections of {directory}: it rehearsed on plan {base.get('plan')} "
                          f"(or another calibration), not plan {plan.version}, and a correction is what a strike "
                          "needed on its own plan")
-    tensors = ckpt.tensors
-    optional = {field: tensors[name].numpy() for field, name in
-                (("leads", checkpoints.REHEARSAL_LEADS), ("places", checkpoints.REHEARSAL_PLACES)) if name in tensors}
-    return kinematic.Rehearsal(*(tensors[name].numpy() for name in checkpoints.REHEARSAL_TENSORS), **optional)
+    return checkpoints.rehearsal_from_tensors(ckpt.tensors)
 
 
 def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", plan: Optional[kinematic.Plan] = None,
