@@ -438,8 +438,7 @@ def test_page_loads_and_scene_draws(page, studio, artifacts_dir):
 
 
 def test_intensity_slider_changes_commanded_targets(page, studio):
-    # Half speed: the checks below need notes still ahead of the performance at the end,
-    # and on a slow CPU with software WebGL they take longer than the song lasts at 1x.
+    # Half speed, so that c changes while notes are still ahead.
     set_speed(page, studio, 0.5)
     set_intensity(page, studio, 1.0)
     restart(page, studio)
@@ -449,6 +448,10 @@ def test_intensity_slider_changes_commanded_targets(page, studio):
     set_slider(page, c)
     assert page.inner_text("#intensity-value") == "0.60"  # updates on input, before the server answers
     wait_until(lambda: abs(studio.api("/api/state")["intensity"] - c) < 1e-9, 30, what="the studio to take c")
+    # c was changed during play; the checks below then run on a paused performance, so that
+    # no load on the machine can play it past the notes they look at (under load in
+    # session 39 it reached the song's end first: "no future note on the roll").
+    pause(page, studio)
 
     def check(notes, step):
         future = [n for n in notes if n["step"] >= step]
