@@ -16,7 +16,7 @@ new one, never a mix (a mismatch is detected and reported).
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, Optional, Union
+from typing import Callable, Dict, Optional, Tuple, Union
 
 import numpy as np
 import torch
@@ -102,15 +102,36 @@ def _search_changes(config: dict) -> list:
     return list(fingers.get("earlier", ())) + list(fingers.get("changed", ()))
 
 
+def _fingers_changed(config: dict) -> Dict[Tuple[int, int], Tuple[Optional[int], int]]:
+    """Per note (onset, key) the searches gave another finger: its finger before the first
+    change (None: a note the fingering left out) and after the last."""
+    notes: Dict[Tuple[int, int], Tuple[Optional[int], int]] = {}
+    for change in _search_changes(config):
+        if "to" in change:
+            note = (change["onset"], change["key"])
+            notes[note] = (notes[note][0] if note in notes else change.get("from"), change["to"])
+    return notes
+
+
 def fingers_moved(config: dict) -> int:
-    """How many notes a rehearsal moved to other fingers (`rehearsal.search_fingers`; 0 for
-    a rehearsal that did not search, or a checkpoint that is no rehearsal)."""
-    return sum(change.get("from") is not None for change in _search_changes(config))
+    """How many notes a rehearsal plays with other fingers than its fingering gives them
+    (`rehearsal.search_fingers`; 0 for a rehearsal that did not search, or a checkpoint
+    that is no rehearsal): as it recorded them against its fingering
+    (`rehearsal.against_fingering`), else, for one saved before, from its searches' changes
+    note by note (a note one search moved and a later one moved back is not moved)."""
+    counted = (config.get("rehearsal") or {}).get("against_fingering")
+    if counted is not None:
+        return int(counted["moved"])
+    return sum(first is not None and first != last for first, last in _fingers_changed(config).values())
 
 
 def notes_added(config: dict) -> int:
-    """How many notes the fingering left out that a rehearsal's search found a finger for."""
-    return sum("to" in change and change.get("from") is None for change in _search_changes(config))
+    """How many notes the fingering left out that a rehearsal plays (`fingers_moved` says
+    how they are counted)."""
+    counted = (config.get("rehearsal") or {}).get("against_fingering")
+    if counted is not None:
+        return int(counted["added"])
+    return sum(first is None for first, _ in _fingers_changed(config).values())
 
 
 def place_is_moved(place: float) -> bool:

@@ -99,7 +99,7 @@ from typing import Callable, Collection, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from cantabile_core import checkpoints, kinematic, rollout
+from cantabile_core import checkpoints, kinematic, rollout, songs
 from cantabile_core.env import CantabileEnv, TaskConfig
 from cantabile_core.files import atomic_write_bytes
 from cantabile_core.rl import hardware
@@ -219,6 +219,7 @@ class Result:
     fingering: str = ""  # the pianist's (`kinematic.FINGERINGS`): the one it rehearsed with
     fingerings: Dict[str, Optional[float]] = field(default_factory=dict)  # each fingering tried -> its mean score uncorrected (None: no choice)
     fingers: Optional[dict] = None  # what the search for fingers did (`search_fingers`); None: no search
+    against_fingering: Optional[Dict[str, int]] = None  # its fingers against the fingering's (`against_fingering`)
     plan: Optional[kinematic.Plan] = None  # the plan it rehearsed on, and replays on
     settings: Optional[Settings] = None  # how
     env_spec: Optional[dict] = None  # the env it played in (`checkpoints.env_spec`)
@@ -465,6 +466,41 @@ def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan,
     return table, _places(moved), record, steps
 
 
+def fingering_strokes(env: CantabileEnv, plan: kinematic.Plan, fingering: str) -> np.ndarray:
+    """(n, 3: finger, onset, key): the strokes of `fingering` as the pianist on `plan` plans
+    them for the env's song, before any rehearsal."""
+    return np.array([(s.finger, s.onset, s.key) for s in kinematic.KinematicPianist(env, plan=plan, fingering=fingering).strokes],
+                    dtype=np.int64).reshape(-1, 3)
+
+
+def against_fingering(planned: np.ndarray, strokes: np.ndarray) -> Dict[str, int]:
+    """How a rehearsal's strokes differ from its fingering's (`planned`, each (n, 3): finger,
+    onset, key): `moved`, the notes it plays with another finger, and `added`, the notes the
+    fingering left out that it plays. Counted note by note, so a note one search moved and
+    a later one moved back is not moved, and the searches of the rehearsals it started from
+    (`fingers_of`) count whether or not their changes were recorded."""
+    fingering = {(int(o), int(k)): int(f) for f, o, k in planned}
+    played = {(int(o), int(k)): int(f) for f, o, k in strokes}
+    return {"moved": sum(note in fingering and fingering[note] != f for note, f in played.items()),
+            "added": sum(note not in fingering for note in played)}
+
+
+def record_against_fingering(directory: Path) -> Dict[str, int]:
+    """Counts the rehearsal checkpoint in `directory` against its fingering, planned again
+    on its plan (`against_fingering`), and records the counts in its config (replaced
+    atomically): for a rehearsal saved before they were recorded."""
+    directory = Path(directory)
+    config = checkpoints.read_config(directory)
+    if not checkpoints.is_rehearsal(config):
+        raise ValueError(f"{directory} is a {config.get('method')} checkpoint, not a rehearsal")
+    env, pianist = rollout.build_policy(directory, songs.load(config["song"]))
+    counts = against_fingering(fingering_strokes(env, pianist.plan, pianist.fingering_mode),
+                               np.array([(s.finger, s.onset, s.key) for s in pianist.strokes], dtype=np.int64))
+    config["rehearsal"]["against_fingering"] = counts
+    atomic_write_bytes(directory / checkpoints.CONFIG, (json.dumps(config, indent=2) + "\n").encode())
+    return counts
+
+
 def fingers_of(directory: Path, song, plan: Optional[kinematic.Plan] = None, any_plan: bool = False
                ) -> Tuple[str, np.ndarray, Optional[np.ndarray], Optional[dict]]:
     """The fingering, strokes (n, 3: finger, onset, key), hand places moved
@@ -545,10 +581,7 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
     envs = _envs(song, settings.intensities, result.fingering)
     first = envs[settings.intensities[0]]
     result.env_spec = checkpoints.env_spec(first)
-    if fingers_from is None or settings.finger_passes:  # the fingering's strokes
-        planned = np.array([(s.finger, s.onset, s.key) for s in
-                            kinematic.KinematicPianist(first, plan=plan, fingering=result.fingering).strokes],
-                           dtype=np.int64).reshape(-1, 3)
+    planned = fingering_strokes(first, plan, result.fingering)
     if fingers_from is None:
         strokes = planned
     elif settings.finger_passes:
@@ -661,6 +694,7 @@ def rehearse(song, settings: Settings = Settings(), fingering: str = "auto", pla
         offsets.append([best[1][k] for k in keys])
         leads.append([best[2][k] for k in keys])
         result.chosen[c] = best[3]
+    result.against_fingering = against_fingering(planned, strokes)
     result.rehearsal = kinematic.Rehearsal(np.array(settings.intensities, dtype=np.float64), strokes,
                                            np.array(offsets, dtype=np.float64),
                                            leads=np.array(leads, dtype=np.int64) if retimes else None,
@@ -688,6 +722,7 @@ def save(directory: Path, song, result: Result) -> Path:
                       "settings": {**asdict(settings), "intensities": list(settings.intensities)},
                       "chosen": {str(c): i for c, i in result.chosen.items()},
                       "fingers": result.fingers,
+                      "against_fingering": result.against_fingering,
                       # per intensity rehearsed, how many strikes start off their written step
                       "retimed": None if result.rehearsal.leads is None else {
                           str(c): int(np.count_nonzero(row)) for c, row in zip(settings.intensities, result.rehearsal.leads)},

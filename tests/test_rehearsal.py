@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -286,6 +287,32 @@ def test_a_rehearsal_checkpoint_replays_the_performance_it_kept(rehearsed):
     assert [r["performance"] for r in logged] == [0, 1]
 
 
+def test_a_rehearsal_counts_its_fingers_against_its_fingering(rehearsed, tmp_path):
+    """A note on another finger is moved, one moved and moved back is not, a note the
+    fingering left out that it plays is added; a rehearsal records the counts when it is
+    saved, and one saved before they were recorded is counted by planning its fingering again."""
+    planned = np.array([(1, 0, 40), (2, 4, 42), (3, 8, 44), (6, 8, 30)])
+    played = np.array([(2, 0, 40), (2, 4, 42), (3, 8, 44), (7, 8, 30), (8, 12, 28)])
+    assert rehearsal.against_fingering(planned, played) == {"moved": 2, "added": 1}
+    song, result, directory = rehearsed
+    assert result.against_fingering == {"moved": 0, "added": 0}  # the labels, no search
+    assert checkpoints.read_config(directory)["rehearsal"]["against_fingering"] == {"moved": 0, "added": 0}
+    # the fixture with two notes on other fingers, saved as a rehearsal before the counts were
+    table = result.rehearsal.strokes.copy()
+    table[[0, 3], 0] = [f + 1 if f % 5 < 4 else f - 1 for f in table[[0, 3], 0]]  # a finger of the same hand
+    moved = dataclasses.replace(result, rehearsal=dataclasses.replace(result.rehearsal, strokes=table), against_fingering=None)
+    old = rehearsal.save(tmp_path / "twinkle", song, moved)
+    config = checkpoints.read_config(old)
+    del config["rehearsal"]["against_fingering"]
+    (old / checkpoints.CONFIG).write_text(json.dumps(config, indent=2) + "\n")
+    assert checkpoints.fingers_moved(checkpoints.read_config(old)) == 0  # no search recorded a change
+    assert rehearsal.record_against_fingering(old) == {"moved": 2, "added": 0}
+    assert checkpoints.fingers_moved(checkpoints.read_config(old)) == 2
+    checkpoints.load_checkpoint(old)  # still a checkpoint that loads
+    with pytest.raises(ValueError, match="not a rehearsal"):
+        rehearsal.record_against_fingering(Path(checkpoints.__file__).parents[1] / "checkpoints" / "nocturne" / "e2e")
+
+
 def test_a_rehearsal_keeps_the_performance_whose_loudness_follows_the_command():
     """With a loudness weight, the performance kept is the best on Note F1 + Onset F1 +
     Velocity F1 less the weight times |ln(loudness)|, loudness being the on-time strikes'
@@ -431,6 +458,7 @@ def test_a_search_for_fingers_keeps_what_sounds_more_and_the_rehearsal_replays_i
     directory = rehearsal.save(tmp_path / "twinkle", song, result)
     assert checkpoints.read_config(directory)["rehearsal"]["fingers"] == search
     assert checkpoints.places_moved(checkpoints.read_config(directory)) == sum(abs(d) > 1e-9 for d in last.values())
+    assert checkpoints.fingers_moved(checkpoints.read_config(directory)) == len(moved)
     env, policy = rollout.build_policy(directory, song, 1.0)
     assert {(s.onset, s.key): s.finger for s in policy.strokes} == fingers
     assert np.array_equal(policy.rehearsal.places, result.rehearsal.places)
@@ -633,7 +661,7 @@ def test_cli_offers_the_pianists_fingerings():
         assert tuple(choice) == kinematic.FINGERINGS, command
 
 
-def test_a_chord_whose_place_the_search_moved_back_is_not_counted_as_moved():
+def test_a_chord_or_note_the_search_moved_back_is_not_counted_as_moved():
     # the search moved the left hand's place for the chord at step 10 by 1 cm, then back to 0
     # (a later trial of another of its notes), and the right hand's at step 20 by -2 cm
     changed = [{"onset": 10, "key": 40, "hand": 1, "place": 0.01}, {"onset": 20, "key": 50, "hand": 0, "place": -0.02},
@@ -646,3 +674,8 @@ def test_a_chord_whose_place_the_search_moved_back_is_not_counted_as_moved():
         {"onset": 20, "key": 50, "hand": 0, "place": 0.0}, {"onset": 40, "key": 47, "from": None, "to": 8}]}}}
     assert checkpoints.places_moved(again) == 0 and checkpoints.fingers_moved(again) == 1
     assert checkpoints.notes_added(again) == 1
+    # a third search moves the note at step 30 back to its first finger and the added note
+    # at step 40 to another: neither counts as moved, and the added note is still added once
+    third = {"rehearsal": {"fingers": {"earlier": changed + again["rehearsal"]["fingers"]["changed"], "changed": [
+        {"onset": 30, "key": 45, "from": 7, "to": 6}, {"onset": 40, "key": 47, "from": 8, "to": 9}]}}}
+    assert checkpoints.fingers_moved(third) == 0 and checkpoints.notes_added(third) == 1
