@@ -113,25 +113,29 @@ def _fingers_changed(config: dict) -> Dict[Tuple[int, int], Tuple[Optional[int],
     return notes
 
 
+def _finger_counts(config: dict) -> Tuple[int, int]:
+    """(moved, added): the counts `fingers_moved` and `notes_added` give."""
+    counted = (config.get("rehearsal") or {}).get("against_fingering")
+    if counted is not None:
+        return int(counted["moved"]), int(counted["added"])
+    changed = _fingers_changed(config).values()
+    return (sum(first is not None and first != last for first, last in changed),
+            sum(first is None for first, _ in changed))
+
+
 def fingers_moved(config: dict) -> int:
     """How many notes a rehearsal plays with other fingers than its fingering gives them
     (`rehearsal.search_fingers`; 0 for a rehearsal that did not search, or a checkpoint
     that is no rehearsal): as it recorded them against its fingering
     (`rehearsal.against_fingering`), else, for one saved before, from its searches' changes
     note by note (a note one search moved and a later one moved back is not moved)."""
-    counted = (config.get("rehearsal") or {}).get("against_fingering")
-    if counted is not None:
-        return int(counted["moved"])
-    return sum(first is not None and first != last for first, last in _fingers_changed(config).values())
+    return _finger_counts(config)[0]
 
 
 def notes_added(config: dict) -> int:
     """How many notes the fingering left out that a rehearsal plays (`fingers_moved` says
     how they are counted)."""
-    counted = (config.get("rehearsal") or {}).get("against_fingering")
-    if counted is not None:
-        return int(counted["added"])
-    return sum(first is None for first, _ in _fingers_changed(config).values())
+    return _finger_counts(config)[1]
 
 
 def place_is_moved(place: float) -> bool:
@@ -232,7 +236,12 @@ def save_checkpoint(directory: Path, config: dict, tensors: Dict[str, torch.Tens
     metadata = {"steps": str(config["steps"])}
     data = save({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, metadata=metadata)
     atomic_write_bytes(directory / WEIGHTS, data)
-    atomic_write_bytes(directory / CONFIG, (json.dumps(config, indent=2) + "\n").encode())
+    write_config(directory, config)
+
+
+def write_config(directory: Path, config: dict) -> None:
+    """Replaces a checkpoint's config atomically (after its tensors, when both change)."""
+    atomic_write_bytes(Path(directory) / CONFIG, (json.dumps(config, indent=2) + "\n").encode())
 
 
 def is_checkpoint(directory: Path) -> bool:

@@ -466,11 +466,15 @@ def search_fingers(env: CantabileEnv, strokes: np.ndarray, plan: kinematic.Plan,
     return table, _places(moved), record, steps
 
 
+def stroke_table(strokes: Sequence[kinematic.Stroke]) -> np.ndarray:
+    """(n, 3: finger, onset, key): `strokes` as a rehearsal's tensors list them."""
+    return np.array([(s.finger, s.onset, s.key) for s in strokes], dtype=np.int64).reshape(-1, 3)
+
+
 def fingering_strokes(env: CantabileEnv, plan: kinematic.Plan, fingering: str) -> np.ndarray:
     """(n, 3: finger, onset, key): the strokes of `fingering` as the pianist on `plan` plans
     them for the env's song, before any rehearsal."""
-    return np.array([(s.finger, s.onset, s.key) for s in kinematic.KinematicPianist(env, plan=plan, fingering=fingering).strokes],
-                    dtype=np.int64).reshape(-1, 3)
+    return stroke_table(kinematic.KinematicPianist(env, plan=plan, fingering=fingering).strokes)
 
 
 def against_fingering(planned: np.ndarray, strokes: np.ndarray) -> Dict[str, int]:
@@ -494,10 +498,9 @@ def record_against_fingering(directory: Path) -> Dict[str, int]:
     if not checkpoints.is_rehearsal(config):
         raise ValueError(f"{directory} is a {config.get('method')} checkpoint, not a rehearsal")
     env, pianist = rollout.build_policy(directory, songs.load(config["song"]))
-    counts = against_fingering(fingering_strokes(env, pianist.plan, pianist.fingering_mode),
-                               np.array([(s.finger, s.onset, s.key) for s in pianist.strokes], dtype=np.int64))
+    counts = against_fingering(fingering_strokes(env, pianist.plan, pianist.fingering_mode), stroke_table(pianist.strokes))
     config["rehearsal"]["against_fingering"] = counts
-    atomic_write_bytes(directory / checkpoints.CONFIG, (json.dumps(config, indent=2) + "\n").encode())
+    checkpoints.write_config(directory, config)
     return counts
 
 

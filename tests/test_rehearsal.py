@@ -304,7 +304,7 @@ def test_a_rehearsal_counts_its_fingers_against_its_fingering(rehearsed, tmp_pat
     old = rehearsal.save(tmp_path / "twinkle", song, moved)
     config = checkpoints.read_config(old)
     del config["rehearsal"]["against_fingering"]
-    (old / checkpoints.CONFIG).write_text(json.dumps(config, indent=2) + "\n")
+    checkpoints.write_config(old, config)
     assert checkpoints.fingers_moved(checkpoints.read_config(old)) == 0  # no search recorded a change
     assert rehearsal.record_against_fingering(old) == {"moved": 2, "added": 0}
     assert checkpoints.fingers_moved(checkpoints.read_config(old)) == 2
